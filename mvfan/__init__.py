@@ -1,0 +1,3 @@
+"""mvfan: 3D object detection on 4D radar point clouds."""
+
+__version__ = "0.1.0"

@@ -1,0 +1,128 @@
+"""What the VoD and Astyx datasets share: split lists, frame look-up and the item protocol."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Callable, List, Optional, Sequence, Tuple
+
+import numpy as np
+import torch
+
+from mvfan.data.kitti_format import read_text
+from mvfan.errors import DataFormatError, PathLike
+from mvfan.structures import Boxes3D, Frame
+
+Transform = Callable[[Frame, np.random.Generator], Frame]
+_FRAME_ID = re.compile(r"^[A-Za-z0-9_\-]+$")
+
+
+def read_split_file(path: PathLike) -> List[str]:
+    """Frame ids of an ImageSets list, one a line (blank lines skipped).
+
+    Raises DataFormatError for ids that are not plain names or that appear twice.
+    """
+    ids: List[str] = []
+    seen = {}
+    for number, raw in enumerate(read_text(path).splitlines(), start=1):
+        token = raw.strip()
+        if not token:
+            continue
+        if not _FRAME_ID.match(token):
+            raise DataFormatError(path, f"expected one frame id (letters, digits, '_' or '-') a line, got {token[:40]!r}", line=number)
+        if token in seen:
+            raise DataFormatError(path, f"frame id {token!r} listed twice (first on line {seen[token]})", line=number)
+        seen[token] = number
+        ids.append(token)
+    return ids
+
+
+def check_split_frames(split_file: PathLike, ids: Sequence[str], present: Callable[[str], Optional[str]]) -> None:
+    """Raise one DataFormatError naming the split file, line and id of the first frame whose files are missing.
+
+    ``present(id)`` returns None when the frame is complete, else a description of what is missing.
+    """
+    missing = [(i, problem) for i, problem in ((i, present(i)) for i in ids) if problem]
+    if missing:
+        first_id, problem = missing[0]
+        line = list(ids).index(first_id) + 1
+        more = f" ({len(missing)} of {len(ids)} frames are incomplete)" if len(missing) > 1 else ""
+        raise DataFormatError(split_file, f"frame {first_id!r}: {problem}{more}", line=line)
+
+
+def labels_for(class_names: Sequence[str], classes: Sequence[str]) -> torch.Tensor:
+    """(M,) int64 index of each class name in ``classes``, -1 for other classes."""
+    index = {c: i for i, c in enumerate(classes)}
+    return torch.tensor([index.get(c, -1) for c in class_names], dtype=torch.int64)
+
+
+def make_frame(
+    frame_id: str,
+    points: np.ndarray,
+    feature_names: Sequence[str],
+    boxes: np.ndarray,
+    class_names: Sequence[str],
+    occlusion: Sequence[int],
+    classes: Sequence[str],
+    has_labels: bool = True,
+) -> Frame:
+    """A Frame from numpy arrays: float32 points and boxes, labels from ``classes``."""
+    return Frame(
+        frame_id=frame_id,
+        points=torch.from_numpy(np.ascontiguousarray(points, dtype=np.float32)),
+        feature_names=tuple(feature_names),
+        boxes=Boxes3D(torch.from_numpy(np.asarray(boxes, dtype=np.float64).reshape(-1, 7)).to(torch.float32)),
+        class_names=tuple(class_names),
+        labels=labels_for(class_names, classes),
+        classes=tuple(classes),
+        occlusion=torch.tensor(list(occlusion), dtype=torch.int64),
+        has_labels=has_labels,
+    )
+
+
+def select_columns(points: np.ndarray, names: Sequence[str], wanted: Optional[Sequence[str]], path: PathLike) -> Tuple[np.ndarray, Tuple[str, ...]]:
+    """Keep the ``wanted`` columns (all when None), in that order."""
+    if wanted is None:
+        return points, tuple(names)
+    unknown = [w for w in wanted if w not in names]
+    if unknown:
+        raise DataFormatError(path, f"unknown point features {unknown}; this dataset has {tuple(names)}", field="point_features")
+    if tuple(wanted[:3]) != ("x", "y", "z"):
+        raise DataFormatError(path, f"point_features must start with x, y, z, got {tuple(wanted)}", field="point_features")
+    return points[:, [list(names).index(w) for w in wanted]], tuple(wanted)
+
+
+class RadarDataset(torch.utils.data.Dataset):
+    """Base of the dataset loaders: an ordered list of frame ids and optional transforms.
+
+    ``dataset[i]`` loads frame i and applies the transforms with a generator seeded by
+    ``(seed, epoch, i)``, so augmentations are reproducible whatever the worker layout.
+    """
+
+    def __init__(self, frame_ids: Sequence[str], transforms: Optional[Transform] = None, seed: int = 0) -> None:
+        self.frame_ids: Tuple[str, ...] = tuple(frame_ids)
+        self.transforms = transforms
+        self.seed = seed
+        self.epoch = 0
+
+    def __len__(self) -> int:
+        return len(self.frame_ids)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def load_frame(self, frame_id: str) -> Frame:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def __getitem__(self, index: int) -> Frame:
+        frame = self.load_frame(self.frame_ids[index])
+        if self.transforms is not None:
+            rng = np.random.default_rng([self.seed, self.epoch, index])
+            frame = self.transforms(frame, rng)
+        return frame
+
+
+def require_dir(path: Path, what: str) -> Path:
+    if not path.is_dir():
+        raise DataFormatError(path, f"{what} not found (expected a folder)")
+    return path
