@@ -1,0 +1,43 @@
+# Astyx HiRes2019, radar only: the paper's grids (Table 1) and recipe (Sec. 4.3).
+# Every field is written out; `mvfan` refuses unknown keys. See docs/config.md.
+
+data:
+  # Dataset format: vod or astyx.
+  dataset: astyx
+  # Point columns of radar_6455/*.txt: x, y, z (m, radar frame), v_r radial velocity (m/s),
+  # mag reflected power (magnitude).
+  point_features: [x, y, z, v_r, mag]
+  # Radar-assisted features R of the paper (Astyx has no ego-compensated velocity).
+  radar_features: [v_r, mag]
+  # Detected and evaluated classes, in the order of the head's outputs.
+  classes: [Car]
+  # Point range = BEV range: x_min, y_min, z_min, x_max, y_max, z_max (m). Points outside are dropped.
+  point_range_m: [0.0, -39.68, -3.0, 99.84, 39.68, 1.0]
+  # Dataset root: the Astyx dataset folder. Empty: given on the command line.
+  root: ""
+  # Astyx frames are single scans: must be 1.
+  num_scans: 1
+  # Split names (files listing frame ids; the paper's 75/25 split).
+  train_split: train
+  val_split: val
+  # VoD only; the Astyx recipe uses every point in range.
+  camera_view_filter: false
+  # No feature normalisation.
+  feature_norm: {}
+
+grid:
+  # Cylinder range: rho_min, phi_min, z_min, rho_max, phi_max, z_max (m, rad, m);
+  # phi = atan2(y, x) + pi/2, so the forward half-plane is [0, pi].
+  cylinder_range: [0.0, 0.0, -3.0, 100.6, pi, 1.0]
+  # Cylinder cell: rho (m), phi (rad), z (m). One rho cell; 1280 x 100 (phi x z) pillars.
+  cylinder_cell: [100.6, pi/1280, 0.04]
+  # BEV cell: x, y, z (m) over data.point_range_m; 624 x 496 pillars.
+  bev_cell_m: [0.16, 0.16, 4.0]
+
+augment:
+  # Probability of a flip about the x axis (y -> -y, yaw -> -yaw).
+  flip_y_prob: 0.5
+  # Global scaling factor range of positions and boxes (velocities unchanged).
+  scale_range: [0.95, 1.05]
+  # Shuffle the order of each frame's points.
+  shuffle_points: true
