@@ -48,7 +48,7 @@ class Boxes3D:
 
     def __init__(self, tensor: Union[Tensor, Sequence[Sequence[float]]]) -> None:
         t = torch.as_tensor(tensor)
-        if t.numel() == 0:
+        if t.numel() == 0 and t.dim() == 1:
             t = t.reshape(0, BOX_DIM)
         if not t.is_floating_point():
             t = t.to(torch.get_default_dtype())
@@ -232,10 +232,13 @@ class GridSpec:
             boolean mask of the points inside ``[lower, upper)`` on every axis.
         """
         lower = coords.new_tensor(self.lower)
+        upper = coords.new_tensor(self.upper)
         cell = coords.new_tensor(self.cell_size)
         shape = torch.tensor(self.shape, device=coords.device)
         raw = torch.floor((coords - lower) / cell).to(torch.int64)  # (N, 3)
-        inside = ((raw >= 0) & (raw < shape)).all(dim=1)
+        # Decide "inside" on the coordinates: a point a float step below `upper` can round into
+        # cell n; it is inside and takes the last cell.
+        inside = ((coords >= lower) & (coords < upper)).all(dim=1)
         index = torch.minimum(torch.clamp(raw, min=0), shape - 1)
         return index, inside
 
@@ -249,11 +252,11 @@ class GridSpec:
         n = self.shape[axis]
         return self.lower[axis] + (torch.arange(n, dtype=torch.float64, device=device) + 0.5).to(dtype) * self.cell_size[axis]
 
-    def cell_centres(self, index: Tensor) -> Tensor:
+    def cell_centres(self, index: Tensor, dtype: torch.dtype = torch.float32) -> Tensor:
         """(N, 3) centres of the cells with (N, 3) integer indices."""
-        lower = torch.tensor(self.lower, dtype=torch.float32, device=index.device)
-        cell = torch.tensor(self.cell_size, dtype=torch.float32, device=index.device)
-        return lower + (index.to(torch.float32) + 0.5) * cell
+        lower = torch.tensor(self.lower, dtype=dtype, device=index.device)
+        cell = torch.tensor(self.cell_size, dtype=dtype, device=index.device)
+        return lower + (index.to(dtype) + 0.5) * cell
 
 
 # --------------------------------------------------------------------------- points
@@ -300,6 +303,9 @@ class PointBatch:
         names = tuple(feature_names)
         if not frames:
             return cls(torch.zeros(0, len(names)), torch.zeros(1, dtype=torch.int64), names)
+        for i, f in enumerate(frames):
+            empty = f.numel() == 0 and f.dim() == 2 and f.shape[1] == 0
+            _check(f.dim() == 2 and (f.shape[1] == len(names) or empty), f"frame {i}: expected (N, {len(names)}) points, got shape {tuple(f.shape)}")
         counts = [f.shape[0] for f in frames]
         offsets = torch.zeros(len(frames) + 1, dtype=torch.int64)
         offsets[1:] = torch.cumsum(torch.tensor(counts, dtype=torch.int64), 0)
@@ -352,6 +358,7 @@ class PointBatch:
 
     def select(self, mask: Tensor) -> "PointBatch":
         """Keep the points where the (N,) boolean ``mask`` is true; frames stay in place (some may become empty)."""
+        _check(mask.dtype == torch.bool, f"mask must be boolean, got {mask.dtype}")
         _check(mask.shape == (self.num_points,), f"mask must have shape ({self.num_points},), got {tuple(mask.shape)}")
         counts = torch.zeros(self.batch_size, dtype=torch.int64, device=self.points.device)
         counts.index_add_(0, self.batch_index, mask.to(torch.int64))
@@ -470,9 +477,11 @@ class Batch:
         return len(self.frame_ids)
 
     def boxes_of(self, b: int) -> Boxes3D:
+        _check(0 <= b < self.batch_size, f"frame index {b} out of range for batch size {self.batch_size}")
         return self.boxes[int(self.box_offsets[b]) : int(self.box_offsets[b + 1])]
 
     def labels_of(self, b: int) -> Tensor:
+        _check(0 <= b < self.batch_size, f"frame index {b} out of range for batch size {self.batch_size}")
         return self.labels[int(self.box_offsets[b]) : int(self.box_offsets[b + 1])]
 
     def to(self, *args, **kwargs) -> "Batch":
@@ -488,7 +497,7 @@ class Detections:
     Args:
         frame_id: the frame's id.
         boxes: the N detected boxes.
-        scores: (N,) confidence in [0, 1].
+        scores: (N,) finite confidence scores (sigmoid outputs in [0, 1] for mvfan's heads).
         labels: (N,) int64 index into ``classes``.
         classes: the detection classes.
     """
