@@ -1,0 +1,158 @@
+"""The `mvfan` command line (also `python -m mvfan`).
+
+Every error caused by user input is an MvfanError: it is printed as one line without a
+traceback and the command exits with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import List, Optional, Sequence
+
+from mvfan import __version__
+from mvfan.errors import MvfanError
+
+DESCRIPTION = """\
+mvfan: 3D object detection on 4D radar point clouds (MVFAN, PointPillars) on
+View-of-Delft and Astyx HiRes2019.
+
+subcommands:
+  simulate   write a simulated radar dataset in the exact VoD or Astyx on-disk format
+  inspect    summarise a dataset split, or show one frame's points and boxes
+  configs    list the built-in configs
+  config     print a resolved config (built-in name or YAML file, with --set overrides)
+
+Run `mvfan SUBCOMMAND --help` for the options of each.
+"""
+
+
+def _add_simulate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "simulate",
+        help="write a simulated VoD- or Astyx-format dataset",
+        description="Simulate radar scenes (ego vehicle, road users, static world, clutter) and write them "
+        "in the exact on-disk format of View-of-Delft or Astyx HiRes2019, so the real loaders read them. "
+        "Prints the mean points per frame and the share of moving points at the end.",
+    )
+    p.add_argument("--format", choices=("vod", "astyx"), required=True, help="on-disk format to write")
+    p.add_argument("--out", required=True, help="output folder (created; must be empty unless --overwrite)")
+    p.add_argument("--frames", type=int, default=100, help="number of frames (default 100)")
+    p.add_argument("--scans", type=int, choices=(1, 3, 5), default=1, help="accumulated radar scans per frame (VoD only; default 1)")
+    p.add_argument("--seed", type=int, default=0, help="random seed; each frame has its own stream (default 0)")
+    p.add_argument("--val-fraction", type=float, default=0.2, help="share of frames listed in ImageSets/val.txt (default 0.2)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing non-empty output folder")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(run=_run_simulate)
+
+
+def _run_simulate(args: argparse.Namespace) -> int:
+    from mvfan.sim import write_dataset
+
+    if args.frames < 1:
+        raise MvfanError(f"--frames: expected a positive number, got {args.frames}")
+    if not 0.0 <= args.val_fraction < 1.0:
+        raise MvfanError(f"--val-fraction: expected a value in [0, 1), got {args.val_fraction}")
+    summary = write_dataset(
+        args.format, args.out, args.frames, scans=args.scans, seed=args.seed, progress=not args.no_progress,
+        val_fraction=args.val_fraction, overwrite=args.overwrite,
+    )
+    print(summary.format())
+    return 0
+
+
+def _add_inspect(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "inspect",
+        help="summarise a dataset split or show one frame",
+        description="Summarise a split (frames, points per frame, objects per class, frames without points "
+        "or labels) or, with --frame, list one frame's points and boxes in the radar frame "
+        "(x forward, y left, z up; boxes as x y z l w h yaw). Check a conversion before you train for days.",
+    )
+    p.add_argument("--dataset", choices=("vod", "astyx"), required=True)
+    p.add_argument("--root", required=True, help="VoD: the folder holding ImageSets/ and training/ (e.g. .../radar_5frames); "
+                   "Astyx: the release folder dataset_astyx_hires2019")
+    p.add_argument("--split", default="train", help="split list name (default train)")
+    p.add_argument("--scans", type=int, choices=(1, 3, 5), default=1, help="VoD variant when --root is the VoD top folder")
+    p.add_argument("--frame", help="show this frame instead of the split summary")
+    p.add_argument("--config", help="config whose data.point_range_m defines the detection range (default: the dataset's built-in config)")
+    p.add_argument("--json", action="store_true", help="print JSON instead of text")
+    p.set_defaults(run=_run_inspect)
+
+
+def _run_inspect(args: argparse.Namespace) -> int:
+    from mvfan.config import load_config
+    from mvfan.data.inspect import describe_frame, format_frame, format_summary, open_dataset, summarize_split
+
+    cfg = load_config(args.config or args.dataset)
+    if cfg.data.dataset != args.dataset:
+        raise MvfanError(f"--config: {args.config} is a {cfg.data.dataset} config, but --dataset is {args.dataset}")
+    ds = open_dataset(args.dataset, args.root, args.split, args.scans)
+    point_range = cfg.data.point_range_m
+    if args.frame is not None:
+        result = describe_frame(ds, args.frame, point_range)
+        print(json.dumps(result) if args.json else format_frame(result))
+    else:
+        result = summarize_split(ds, point_range, progress=not args.json and sys.stderr.isatty())
+        print(json.dumps(result, indent=2) if args.json else format_summary(result))
+    return 0
+
+
+def _add_configs(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("configs", help="list the built-in configs", description="List the built-in configs with a line each.")
+    p.set_defaults(run=_run_configs)
+    p = sub.add_parser(
+        "config",
+        help="print a resolved config",
+        description="Load a config (a built-in name such as `vod`, or a YAML file), apply --set overrides and print "
+        "the resolved config as YAML; the output loads back unchanged.",
+    )
+    p.add_argument("config", help="built-in config name or path to a YAML file")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a field, e.g. --set grid.bev_cell_m=[0.08,0.08,5] (repeatable)")
+    p.set_defaults(run=_run_config)
+
+
+def _run_configs(args: argparse.Namespace) -> int:
+    from mvfan.config import builtin_config_names, builtin_config_summary
+
+    for name in builtin_config_names():
+        print(f"{name:<24} {builtin_config_summary(name)}")
+    return 0
+
+
+def _run_config(args: argparse.Namespace) -> int:
+    from mvfan.config import dump_config, load_config
+
+    print(dump_config(load_config(args.config, args.overrides)), end="")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mvfan", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"mvfan {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="SUBCOMMAND")
+    _add_simulate(sub)
+    _add_inspect(sub)
+    _add_configs(sub)
+    return parser
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "run", None) is None:
+        parser.print_help()
+        return 2
+    try:
+        return args.run(args)
+    except MvfanError as err:
+        print(f"mvfan {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"mvfan {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 0
+

@@ -1,0 +1,141 @@
+"""Summaries of a dataset split or of one frame, for `mvfan inspect`."""
+
+from __future__ import annotations
+
+from collections import Counter
+from typing import Any, Dict, List, Optional, Sequence
+
+import numpy as np
+from tqdm import tqdm
+
+from mvfan.data.astyx import AstyxDataset
+from mvfan.data.dataset import RadarDataset
+from mvfan.data.vod import VodDataset, camera_view_mask
+from mvfan.errors import MvfanError
+from mvfan.structures import Frame
+
+EXAMPLES = 5
+
+
+def open_dataset(dataset: str, root: str, split: str, num_scans: int = 1) -> RadarDataset:
+    """The raw loader (no filter, no crop) of a split."""
+    if dataset == "vod":
+        return VodDataset(root, split, num_scans=num_scans)
+    if dataset == "astyx":
+        if num_scans != 1:
+            raise MvfanError(f"--scans: Astyx has single scans only, got {num_scans}")
+        return AstyxDataset(root, split)
+    raise MvfanError(f"--dataset: expected 'vod' or 'astyx', got {dataset!r}")
+
+
+def in_range_mask(frame: Frame, point_range_m: Sequence[float]) -> np.ndarray:
+    xyz = frame.points[:, :3].numpy()
+    lower, upper = np.asarray(point_range_m[:3]), np.asarray(point_range_m[3:])
+    return ((xyz >= lower) & (xyz < upper)).all(axis=1)
+
+
+def detection_mask(ds: RadarDataset, frame: Frame, point_range_m: Sequence[float]) -> np.ndarray:
+    """Points the detector sees: inside the range and, for VoD, inside the camera view."""
+    mask = in_range_mask(frame, point_range_m)
+    if isinstance(ds, VodDataset):
+        mask &= camera_view_mask(frame.points[:, :3].numpy(), ds.load_calib(frame.frame_id))
+    return mask
+
+
+def _stats(values: Sequence[float]) -> Dict[str, float]:
+    if not values:
+        return {"mean": 0.0, "min": 0.0, "median": 0.0, "max": 0.0}
+    a = np.asarray(values, dtype=np.float64)
+    return {"mean": round(float(a.mean()), 2), "min": float(a.min()), "median": float(np.median(a)), "max": float(a.max())}
+
+
+def summarize_split(ds: RadarDataset, point_range_m: Sequence[float], progress: bool = True) -> Dict[str, Any]:
+    """Frames, points per frame (all and in the detection range), objects per class, empty frames."""
+    counts: List[int] = []
+    in_range: List[int] = []
+    per_class: Counter = Counter()
+    occlusion: Counter = Counter()
+    no_points: List[str] = []
+    no_labels: List[str] = []
+    objects = objects_with_points = 0
+    for i in tqdm(range(len(ds)), desc=f"inspect {ds.split}", unit="frame", disable=not progress, leave=False):
+        frame = ds[i]
+        counts.append(frame.num_points)
+        in_range.append(int(detection_mask(ds, frame, point_range_m).sum()))
+        per_class.update(frame.class_names)
+        occlusion.update(frame.occlusion.tolist())
+        if frame.num_points == 0:
+            no_points.append(frame.frame_id)
+        if len(frame.boxes) == 0:
+            no_labels.append(frame.frame_id)
+        if len(frame.boxes):
+            inside = frame.boxes.points_in_boxes(frame.points[:, :3]).any(dim=0)
+            objects += len(frame.boxes)
+            objects_with_points += int(inside.sum())
+    return {
+        "root": str(ds.root),
+        "split": ds.split,
+        "frames": len(ds),
+        "feature_names": list(ds[0].feature_names) if len(ds) else [],
+        "points_per_frame": _stats(counts),
+        "points_in_range_per_frame": _stats(in_range),
+        "point_range_m": list(point_range_m),
+        "objects_per_class": dict(sorted(per_class.items(), key=lambda kv: (-kv[1], kv[0]))),
+        "objects_by_occlusion": {str(k): v for k, v in sorted(occlusion.items())},
+        "objects_with_points_share": round(objects_with_points / objects, 4) if objects else 0.0,
+        "frames_without_points": {"count": len(no_points), "examples": no_points[:EXAMPLES]},
+        "frames_without_labels": {"count": len(no_labels), "examples": no_labels[:EXAMPLES]},
+    }
+
+
+def describe_frame(ds: RadarDataset, frame_id: str, point_range_m: Sequence[float]) -> Dict[str, Any]:
+    """One frame's points and boxes in the radar frame."""
+    if frame_id not in ds.frame_ids:
+        raise MvfanError(f"--frame: {frame_id!r} is not in split {ds.split!r} of {ds.root} ({len(ds)} frames, e.g. {', '.join(ds.frame_ids[:3])})")
+    frame = ds[ds.frame_ids.index(frame_id)]
+    inside = frame.boxes.points_in_boxes(frame.points[:, :3]).sum(dim=0).tolist() if len(frame.boxes) else []
+    boxes = [
+        {"class": name, "label": int(label), "occlusion": int(occ), "box": [round(float(v), 4) for v in box], "points_inside": int(n)}
+        for name, label, occ, box, n in zip(frame.class_names, frame.labels, frame.occlusion, frame.boxes.tensor.tolist(), inside)
+    ]
+    return {
+        "frame_id": frame.frame_id,
+        "split": ds.split,
+        "feature_names": list(frame.feature_names),
+        "num_points": frame.num_points,
+        "points_in_range": int(detection_mask(ds, frame, point_range_m).sum()),
+        "box_fields": ["x", "y", "z", "l", "w", "h", "yaw"],
+        "boxes": boxes,
+        "points": [[round(float(v), 5) for v in row] for row in frame.points.tolist()],
+    }
+
+
+def format_summary(s: Dict[str, Any]) -> str:
+    ppf, pir = s["points_per_frame"], s["points_in_range_per_frame"]
+    lines = [
+        f"{s['root']}  split {s['split']}: {s['frames']} frames, features {' '.join(s['feature_names'])}",
+        f"points per frame      mean {ppf['mean']:.1f}  min {ppf['min']:.0f}  median {ppf['median']:.0f}  max {ppf['max']:.0f}",
+        f"  in detection range  mean {pir['mean']:.1f}  min {pir['min']:.0f}  median {pir['median']:.0f}  max {pir['max']:.0f}  (range {s['point_range_m']})",
+        "objects per class     " + ("  ".join(f"{k} {v}" for k, v in s["objects_per_class"].items()) or "none"),
+        "objects by occlusion  " + ("  ".join(f"{k}: {v}" for k, v in s["objects_by_occlusion"].items()) or "none"),
+        f"objects with >= 1 point inside: {100 * s['objects_with_points_share']:.1f}%",
+    ]
+    for key, text in (("frames_without_points", "frames without points"), ("frames_without_labels", "frames without labels")):
+        entry = s[key]
+        examples = f" (e.g. {', '.join(entry['examples'])})" if entry["examples"] else ""
+        lines.append(f"{text}: {entry['count']}{examples}")
+    return "\n".join(lines)
+
+
+def format_frame(d: Dict[str, Any], max_points: int = 20) -> str:
+    lines = [
+        f"frame {d['frame_id']} (split {d['split']}): {d['num_points']} points, {d['points_in_range']} in detection range; features {' '.join(d['feature_names'])}",
+        f"{len(d['boxes'])} boxes (radar frame: x y z l w h yaw):",
+    ]
+    for b in d["boxes"]:
+        box = " ".join(f"{v:8.3f}" for v in b["box"])
+        lines.append(f"  {b['class']:<14} {box}  occlusion {b['occlusion']}  points {b['points_inside']}")
+    shown = d["points"][:max_points]
+    lines.append(f"points ({len(shown)} of {d['num_points']} shown; --json prints all):")
+    lines += ["  " + " ".join(f"{v:9.3f}" for v in row) for row in shown]
+    return "\n".join(lines)
