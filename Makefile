@@ -17,8 +17,10 @@ $(VENV)/.installed: pyproject.toml
 
 venv: $(VENV)/.installed
 
+# Until training lands, the demo simulates a small VoD-format dataset and inspects it.
 demo: $(VENV)/.installed
-	$(VENV)/bin/mvfan demo
+	$(VENV)/bin/mvfan simulate --format vod --out runs/demo/vod_sim --frames 200 --scans 1 --seed 0 --overwrite
+	$(VENV)/bin/mvfan inspect --dataset vod --root runs/demo/vod_sim --split train
 
 test: $(VENV)/.installed
 	$(PY) -m pytest -q
