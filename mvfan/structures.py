@@ -13,8 +13,8 @@ the width, ``h`` the height, and ``yaw`` the heading angle counter-clockwise fro
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import Iterable, Optional, Sequence, Tuple, Union
+from dataclasses import dataclass
+from typing import Iterable, Sequence, Tuple, Union
 
 import torch
 from torch import Tensor

@@ -14,7 +14,7 @@ from typing import List, Optional, Sequence, Tuple
 import numpy as np
 
 from mvfan.data.dataset import (
-    RadarDataset, Transform, check_split_frames, make_frame, read_split_file, require_dir, select_columns,
+    RadarDataset, Transform, check_split_frames, make_frame, read_split_file, select_columns,
 )
 from mvfan.data.kitti_format import (
     KittiObject, VodCalibration, camera_to_radar_boxes, objects_to_arrays, parse_kitti_labels, parse_vod_calib,
