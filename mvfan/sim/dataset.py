@@ -1,0 +1,162 @@
+"""Write a whole simulated dataset in the on-disk layout of VoD or Astyx, with a summary."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import Counter
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Dict, Tuple
+
+import numpy as np
+from tqdm import tqdm
+
+from mvfan.data.vod import VOD_REFERENCE_CALIB, camera_view_mask
+from mvfan.errors import MvfanError, PathLike
+from mvfan.sim import astyx_format, vod_format
+from mvfan.sim.files import write_atomic, write_split_lists
+from mvfan.sim.frame import SimFrame, profile_for, simulate_frame
+from mvfan.sim.profiles import ASTYX_SENSOR
+from mvfan.sim.world import points_in_boxes
+
+MOVING_THRESHOLD_MS = 0.5
+# The detection ranges of DESIGN.md section 1, used for the "points in range" statistic.
+_VOD_RANGE = ((0.0, 51.2), (-25.6, 25.6), (-3.0, 2.0))
+_ASTYX_RANGE = ((0.0, 99.84), (-39.68, 39.68), (-3.0, 1.0))
+
+
+@dataclass
+class SimulationSummary:
+    """Statistics of a written dataset (all per frame unless named otherwise)."""
+
+    fmt: str
+    frames: int
+    scans: int
+    seed: int
+    out_dir: str
+    seconds: float = 0.0
+    mean_points_per_frame: float = 0.0
+    points_per_frame_p5_p95: Tuple[float, float] = (0.0, 0.0)
+    mean_points_in_range: float = 0.0
+    points_in_range_definition: str = ""
+    moving_share: float = 0.0
+    moving_share_definition: str = ""
+    objects_per_class: Dict[str, int] = field(default_factory=dict)
+    objects_with_points_share: float = 0.0
+
+    def format(self) -> str:
+        """Human-readable lines, as the command line prints them."""
+        classes = ", ".join(f"{k} {v}" for k, v in sorted(self.objects_per_class.items(), key=lambda kv: -kv[1]))
+        lo, hi = self.points_per_frame_p5_p95
+        return "\n".join([
+            f"simulated {self.frames} {self.fmt} frames ({self.scans} scan{'s' if self.scans > 1 else ''}, seed {self.seed}) "
+            f"in {self.seconds:.1f} s -> {self.out_dir}",
+            f"points per frame: mean {self.mean_points_per_frame:.1f} (5-95%: {lo:.0f}-{hi:.0f})",
+            f"points per frame in range: mean {self.mean_points_in_range:.1f} ({self.points_in_range_definition})",
+            f"moving share: {100 * self.moving_share:.1f}% of points ({self.moving_share_definition})",
+            f"annotated objects: {sum(self.objects_per_class.values())} ({classes})",
+            f"annotated objects with >= 1 radar point: {100 * self.objects_with_points_share:.1f}%",
+        ])
+
+
+class _Stats:
+    """Running statistics over frames."""
+
+    def __init__(self, fmt: str) -> None:
+        self.fmt = fmt
+        self.points, self.in_range, self.moving = [], 0, 0
+        self.classes: Counter = Counter()
+        self.objects = self.hit = 0
+
+    def add(self, frame: SimFrame) -> None:
+        pts = frame.points.astype(np.float64)
+        self.points.append(len(pts))
+        xyz = pts[:, :3]
+        box_range = _VOD_RANGE if self.fmt == "vod" else _ASTYX_RANGE
+        mask = np.ones(len(pts), dtype=bool)
+        for axis, (lo, hi) in enumerate(box_range):
+            mask &= (xyz[:, axis] >= lo) & (xyz[:, axis] <= hi)
+        if self.fmt == "vod":
+            mask &= camera_view_mask(xyz, VOD_REFERENCE_CALIB)
+        self.in_range += int(mask.sum())
+        doppler = pts[:, frame.feature_names.index("v_r_comp" if self.fmt == "vod" else "v_r")]
+        self.moving += int((np.abs(doppler) > MOVING_THRESHOLD_MS).sum())
+        self.classes.update(frame.class_names)
+        self.objects += len(frame.class_names)
+        if len(frame.class_names):
+            self.hit += int(points_in_boxes(xyz, frame.boxes).any(axis=0).sum())
+
+    def summary(self, summary: SimulationSummary) -> SimulationSummary:
+        n = max(len(self.points), 1)
+        total = max(sum(self.points), 1)
+        summary.mean_points_per_frame = float(np.mean(self.points)) if self.points else 0.0
+        summary.points_per_frame_p5_p95 = tuple(float(v) for v in np.percentile(self.points or [0], [5, 95]))
+        summary.mean_points_in_range = self.in_range / n
+        summary.points_in_range_definition = (
+            "x 0..51.2, |y| <= 25.6, z -3..2 m and in the camera image" if self.fmt == "vod" else "x 0..99.84, |y| <= 39.68, z -3..1 m")
+        summary.moving_share = self.moving / total
+        summary.moving_share_definition = (
+            "|v_r_comp| > 0.5 m/s, ego-motion compensated" if self.fmt == "vod"
+            else "|V_r| > 0.5 m/s; Astyx V_r is relative to the moving ego vehicle, not compensated")
+        summary.objects_per_class = dict(self.classes)
+        summary.objects_with_points_share = self.hit / max(self.objects, 1)
+        return summary
+
+
+def _prepare(out: Path, overwrite: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise MvfanError(f"--out {out}: exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not overwrite:
+        raise MvfanError(f"--out {out}: folder exists and is not empty (pass overwrite=True / --overwrite to write into it)")
+    out.mkdir(parents=True, exist_ok=True)
+
+
+def write_dataset(fmt: str, out_dir: PathLike, frames: int, scans: int = 1, seed: int = 0, progress: bool = True,
+                  val_fraction: float = 0.2, overwrite: bool = False) -> SimulationSummary:
+    """Simulate ``frames`` frames and write them under ``out_dir`` in the layout of ``fmt``.
+
+    VoD: ``ImageSets/{train,val}.txt`` and ``training/{velodyne,calib,label_2}/NNNNN.*``.
+    Astyx: ``{radar_6455,groundtruth_obj3d,calibration}/NNNNNN.*``, ``dataset.json`` and
+    ``ImageSets/{train,val}.txt``. The last ``val_fraction`` of the frames form the val list.
+    Both get ``simulation.json`` (the parameters and this summary). Frame files are written
+    atomically. Raises MvfanError for a bad format/scan count or a non-empty ``out_dir``
+    (unless ``overwrite``; files of the same names are then replaced, others left alone).
+    """
+    profile_for(fmt, scans)
+    if frames < 1:
+        raise MvfanError(f"frames: expected a positive number, got {frames}")
+    if not 0.0 <= val_fraction < 1.0:
+        raise MvfanError(f"val_fraction: expected a value in [0, 1), got {val_fraction}")
+    out = Path(out_dir)
+    _prepare(out, overwrite)
+    start = time.perf_counter()
+    stats, ids = _Stats(fmt), []
+    calibration = astyx_format.calibration_json(ASTYX_SENSOR.ground_up)  # the same for every frame
+    if fmt == "vod":
+        vod_format.make_vod_folders(out)
+    else:
+        astyx_format.make_astyx_folders(out)
+    for index in tqdm(range(frames), desc=f"simulate {fmt}", unit="frame", disable=not progress):
+        frame = simulate_frame(fmt, index, seed, scans)
+        if fmt == "vod":
+            vod_format.write_vod_frame(out, frame)
+        else:
+            astyx_format.write_astyx_frame(out, frame, index, calibration)
+        stats.add(frame)
+        ids.append(frame.frame_id)
+    n_val = int(round(frames * val_fraction))
+    write_split_lists(out / "ImageSets", {"train": ids[: frames - n_val], "val": ids[frames - n_val :]})
+    summary = stats.summary(SimulationSummary(fmt, frames, scans, seed, str(out)))
+    summary.seconds = time.perf_counter() - start
+    _write_manifest(out, summary, ids)
+    return summary
+
+
+def _write_manifest(out: Path, summary: SimulationSummary, ids) -> None:
+    info = {"generator": "mvfan.sim", "summary": asdict(summary)}
+    write_atomic(out / "simulation.json", json.dumps(info, indent=2, sort_keys=True) + "\n")
+    if summary.fmt == "astyx":
+        dataset = {"header": astyx_format.ASTYX_HEADER, "generator": "mvfan.sim (simulated radar scenes)",
+                   "frames": list(ids), "sensors": ["radar_6455", "lidar_vlp16", "camera_front"]}
+        write_atomic(out / "dataset.json", json.dumps(dataset, indent=4, sort_keys=True))
