@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 from collections import Counter
@@ -12,6 +13,7 @@ from typing import Dict, Tuple
 import numpy as np
 from tqdm import tqdm
 
+from mvfan.config import load_config
 from mvfan.data.vod import VOD_REFERENCE_CALIB, camera_view_mask
 from mvfan.errors import MvfanError, PathLike
 from mvfan.sim import astyx_format, vod_format
@@ -21,9 +23,6 @@ from mvfan.sim.profiles import ASTYX_SENSOR
 from mvfan.sim.world import points_in_boxes
 
 MOVING_THRESHOLD_MS = 0.5
-# The detection ranges of DESIGN.md section 1, used for the "points in range" statistic.
-_VOD_RANGE = ((0.0, 51.2), (-25.6, 25.6), (-3.0, 2.0))
-_ASTYX_RANGE = ((0.0, 99.84), (-39.68, 39.68), (-3.0, 1.0))
 
 
 @dataclass
@@ -60,6 +59,19 @@ class SimulationSummary:
         ])
 
 
+@functools.lru_cache(maxsize=None)
+def _point_range(fmt: str) -> Tuple[float, ...]:
+    return load_config(fmt).data.point_range_m
+
+
+def in_detection_view(fmt: str, xyz: np.ndarray) -> np.ndarray:
+    """(N,) points inside the detection range of the dataset's built-in config (half-open, as the
+    range crop) and, for VoD, inside the camera image."""
+    r = _point_range(fmt)
+    mask = ((xyz >= np.asarray(r[:3])) & (xyz < np.asarray(r[3:]))).all(axis=1)
+    return mask & camera_view_mask(xyz, VOD_REFERENCE_CALIB) if fmt == "vod" else mask
+
+
 class _Stats:
     """Running statistics over frames."""
 
@@ -73,13 +85,7 @@ class _Stats:
         pts = frame.points.astype(np.float64)
         self.points.append(len(pts))
         xyz = pts[:, :3]
-        box_range = _VOD_RANGE if self.fmt == "vod" else _ASTYX_RANGE
-        mask = np.ones(len(pts), dtype=bool)
-        for axis, (lo, hi) in enumerate(box_range):
-            mask &= (xyz[:, axis] >= lo) & (xyz[:, axis] <= hi)
-        if self.fmt == "vod":
-            mask &= camera_view_mask(xyz, VOD_REFERENCE_CALIB)
-        self.in_range += int(mask.sum())
+        self.in_range += int(in_detection_view(self.fmt, xyz).sum())
         doppler = pts[:, frame.feature_names.index("v_r_comp" if self.fmt == "vod" else "v_r")]
         self.moving += int((np.abs(doppler) > MOVING_THRESHOLD_MS).sum())
         self.classes.update(frame.class_names)
@@ -93,8 +99,9 @@ class _Stats:
         summary.mean_points_per_frame = float(np.mean(self.points)) if self.points else 0.0
         summary.points_per_frame_p5_p95 = tuple(float(v) for v in np.percentile(self.points or [0], [5, 95]))
         summary.mean_points_in_range = self.in_range / n
-        summary.points_in_range_definition = (
-            "x 0..51.2, |y| <= 25.6, z -3..2 m and in the camera image" if self.fmt == "vod" else "x 0..99.84, |y| <= 39.68, z -3..1 m")
+        r = _point_range(self.fmt)
+        summary.points_in_range_definition = f"x {r[0]:g}..{r[3]:g}, y {r[1]:g}..{r[4]:g}, z {r[2]:g}..{r[5]:g} m" + (
+            " and in the camera image" if self.fmt == "vod" else "")
         summary.moving_share = self.moving / total
         summary.moving_share_definition = (
             "|v_r_comp| > 0.5 m/s, ego-motion compensated" if self.fmt == "vod"
@@ -129,6 +136,14 @@ def write_dataset(fmt: str, out_dir: PathLike, frames: int, scans: int = 1, seed
     if not 0.0 <= val_fraction < 1.0:
         raise MvfanError(f"val_fraction: expected a value in [0, 1), got {val_fraction}")
     out = Path(out_dir)
+    try:
+        return _write(fmt, out, frames, scans, seed, progress, val_fraction, overwrite)
+    except OSError as err:
+        raise MvfanError(f"--out {out}: cannot write {err.filename or out}: {err.strerror or err}") from None
+
+
+def _write(fmt: str, out: Path, frames: int, scans: int, seed: int, progress: bool, val_fraction: float,
+           overwrite: bool) -> SimulationSummary:
     _prepare(out, overwrite)
     start = time.perf_counter()
     stats, ids = _Stats(fmt), []

@@ -11,7 +11,7 @@ from typing import Dict, Iterable, List, NamedTuple, Optional, Sequence
 import numpy as np
 
 from mvfan.data.astyx import AstyxDataset
-from mvfan.data.vod import VOD_REFERENCE_CALIB, camera_view_mask
+from mvfan.sim.dataset import in_detection_view
 from mvfan.sim.frame import simulate_frame
 from mvfan.sim.world import points_in_boxes
 
@@ -32,20 +32,12 @@ def _pct(values: np.ndarray) -> str:
     return " / ".join(f"{v:.1f}" for v in np.percentile(values, PERCENTILES)) if len(values) else "-"
 
 
-def _in_range(fmt: str, xyz: np.ndarray) -> np.ndarray:
-    lim = ((0, 51.2), (-25.6, 25.6), (-3, 2)) if fmt == "vod" else ((0, 99.84), (-39.68, 39.68), (-3, 1))
-    mask = np.ones(len(xyz), dtype=bool)
-    for axis, (lo, hi) in enumerate(lim):
-        mask &= (xyz[:, axis] >= lo) & (xyz[:, axis] <= hi)
-    return mask & camera_view_mask(xyz, VOD_REFERENCE_CALIB) if fmt == "vod" else mask
-
-
 def statistics(fmt: str, samples: Iterable[Sample], range_bins: Sequence[float]) -> Dict[str, str]:
     """Named, formatted statistics over frames."""
     counts, in_range, pts_all, objects = [], 0, [], []
     for s in samples:
         counts.append(len(s.points))
-        in_range += int(_in_range(fmt, s.points[:, :3]).sum())
+        in_range += int(in_detection_view(fmt, s.points[:, :3]).sum())
         pts_all.append(s.points)
         inside = points_in_boxes(s.points[:, :3], s.boxes).sum(axis=0) if len(s.boxes) else np.zeros(0)
         for k, name in enumerate(s.classes):
