@@ -176,3 +176,10 @@ def test_missing_files(small_root):
     (small_root / "groundtruth_obj3d" / "000002.json").unlink()
     with pytest.raises(DataFormatError, match=r"mini\.txt, line 2: frame '000002': missing .*000002\.json"):
         AstyxDataset(small_root, "mini")
+
+
+def test_values_beyond_float32_are_refused(tmp_path):
+    path = tmp_path / "p.txt"
+    path.write_text("\nX Y Z V_r Mag\n1 2 3 0 50\n4 5 6 1e39 50\n")
+    with pytest.raises(DataFormatError, match=r"p\.txt, line 4, field 'v_r': value 1e\+39 is out of the float32 range"):
+        read_astyx_points(path)

@@ -229,3 +229,12 @@ def test_non_utf8_label(vod_root):
     (vod_root / "training" / "label_2" / "00001.txt").write_bytes(b"Car \xff\xfe")
     with pytest.raises(DataFormatError, match="not UTF-8"):
         VodDataset(vod_root, "train")[0]
+
+
+def test_values_beyond_float32_are_refused(vod_root):
+    path = vod_root / "training" / "label_2" / "00001.txt"
+    fields = path.read_text().split()
+    fields[11] = "1e39"  # camera x
+    path.write_text(" ".join(fields) + "\n")
+    with pytest.raises(DataFormatError, match=r"00001\.txt: object 1 of the file: y is out of the float32 range"):
+        VodDataset(vod_root, "train")[0]

@@ -67,6 +67,10 @@ def read_astyx_points(path: PathLike, text: Optional[str] = None) -> np.ndarray:
         values = None
     if values is None or not np.isfinite(values).all():
         _locate_bad_value(path, rows)
+    too_big = np.abs(values) > np.finfo(np.float32).max
+    if too_big.any():
+        row, col = (int(v) for v in np.argwhere(too_big)[0])
+        raise DataFormatError(path, f"value {values[row, col]:g} is out of the float32 range", line=rows[row][0], field=ASTYX_FEATURES[col])
     return values.astype(np.float32)
 
 
@@ -273,4 +277,5 @@ class AstyxDataset(RadarDataset):
         return make_frame(
             frame_id, points, names, astyx_objects_to_boxes(objects), [o.classname for o in objects],
             [o.occlusion for o in objects], self.classes,
+            points_file=self.path("points", frame_id), labels_file=self.path("labels", frame_id),
         )

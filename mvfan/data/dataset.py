@@ -11,7 +11,7 @@ import torch
 
 from mvfan.data.kitti_format import read_text
 from mvfan.errors import DataFormatError, PathLike
-from mvfan.structures import Boxes3D, Frame
+from mvfan.structures import BOX_FIELDS, Boxes3D, Frame
 
 Transform = Callable[[Frame, np.random.Generator], Frame]
 _FRAME_ID = re.compile(r"^[A-Za-z0-9_\-]+$")
@@ -64,14 +64,29 @@ def make_frame(
     class_names: Sequence[str],
     occlusion: Sequence[int],
     classes: Sequence[str],
+    *,
+    points_file: PathLike,
+    labels_file: PathLike,
     has_labels: bool = True,
 ) -> Frame:
-    """A Frame from numpy arrays: float32 points and boxes, labels from ``classes``."""
+    """A Frame from numpy arrays: float32 points and boxes, labels from ``classes``.
+
+    Values that do not fit float32 (finite in the file, infinite once cast) are refused with a
+    DataFormatError naming the file, so nothing non-finite ever enters a Frame.
+    """
+    with np.errstate(over="ignore"):
+        points32 = np.ascontiguousarray(points, dtype=np.float32)
+        boxes32 = np.asarray(boxes, dtype=np.float64).reshape(-1, 7).astype(np.float32)
+    for path, array, what, names in ((points_file, points32, "point", feature_names), (labels_file, boxes32, "object", BOX_FIELDS)):
+        bad = ~np.isfinite(array)
+        if bad.any():
+            row, col = (int(v) for v in np.argwhere(bad)[0])
+            raise DataFormatError(path, f"{what} {row + 1} of the file: {names[col]} is out of the float32 range (|v| > 3.4e38)")
     return Frame(
         frame_id=frame_id,
-        points=torch.from_numpy(np.ascontiguousarray(points, dtype=np.float32)),
+        points=torch.from_numpy(points32),
         feature_names=tuple(feature_names),
-        boxes=Boxes3D(torch.from_numpy(np.asarray(boxes, dtype=np.float64).reshape(-1, 7)).to(torch.float32)),
+        boxes=Boxes3D(torch.from_numpy(boxes32)),
         class_names=tuple(class_names),
         labels=labels_for(class_names, classes),
         classes=tuple(classes),

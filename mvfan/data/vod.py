@@ -182,5 +182,5 @@ class VodDataset(RadarDataset):
         objects = self.load_labels(frame_id)
         return make_frame(
             frame_id, points, names, vod_objects_to_radar(objects, calib), [o.type for o in objects],
-            [o.occluded for o in objects], self.classes, has_labels=has_labels,
+            [o.occluded for o in objects], self.classes, points_file=point_file, labels_file=label_file, has_labels=has_labels,
         )
