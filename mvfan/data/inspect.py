@@ -10,6 +10,7 @@ from tqdm import tqdm
 
 from mvfan.data.astyx import AstyxDataset
 from mvfan.data.dataset import RadarDataset
+from mvfan.data.transforms import points_in_range
 from mvfan.data.vod import VodDataset, camera_view_mask
 from mvfan.errors import MvfanError
 from mvfan.structures import Frame
@@ -28,15 +29,9 @@ def open_dataset(dataset: str, root: str, split: str, num_scans: int = 1) -> Rad
     raise MvfanError(f"--dataset: expected 'vod' or 'astyx', got {dataset!r}")
 
 
-def in_range_mask(frame: Frame, point_range_m: Sequence[float]) -> np.ndarray:
-    xyz = frame.points[:, :3].numpy()
-    lower, upper = np.asarray(point_range_m[:3]), np.asarray(point_range_m[3:])
-    return ((xyz >= lower) & (xyz < upper)).all(axis=1)
-
-
 def detection_mask(ds: RadarDataset, frame: Frame, point_range_m: Sequence[float]) -> np.ndarray:
     """Points the detector sees: inside the range and, for VoD, inside the camera view."""
-    mask = in_range_mask(frame, point_range_m)
+    mask = points_in_range(frame.points[:, :3], point_range_m).numpy()
     if isinstance(ds, VodDataset):
         mask &= camera_view_mask(frame.points[:, :3].numpy(), ds.load_calib(frame.frame_id))
     return mask

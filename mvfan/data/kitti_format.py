@@ -11,7 +11,6 @@ not truncation in VoD (a moving/static flag or a track id) and is kept as a stri
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
@@ -292,7 +291,3 @@ def objects_to_arrays(objects: Sequence[KittiObject]) -> Tuple[np.ndarray, np.nd
     hwl = np.array([(o.h, o.w, o.l) for o in objects], dtype=np.float64).reshape(-1, 3)
     ry = np.array([o.rotation_y for o in objects], dtype=np.float64).reshape(-1)
     return location, hwl, ry
-
-
-def exists(path: PathLike) -> bool:
-    return os.path.isfile(path)

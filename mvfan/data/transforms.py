@@ -69,6 +69,12 @@ def scale(frame: Frame, factor: float) -> Frame:
     return frame.replace(points=points, boxes=frame.boxes.scale(factor))
 
 
+def points_in_range(xyz: torch.Tensor, point_range_m: Sequence[float]) -> torch.Tensor:
+    """(N,) bool: ``lower <= p < upper`` on all three axes for (N, 3) coordinates."""
+    lower, upper = _split_range(point_range_m)
+    return ((xyz >= xyz.new_tensor(lower)) & (xyz < xyz.new_tensor(upper))).all(dim=1)
+
+
 def range_crop(frame: Frame, point_range_m: Sequence[float]) -> Frame:
     """Keep the points and boxes inside ``point_range_m = (x_min, y_min, z_min, x_max, y_max, z_max)``.
 
@@ -82,10 +88,7 @@ def range_crop(frame: Frame, point_range_m: Sequence[float]) -> Frame:
     whole, and a kept box may hold no points.
     """
     lower, upper = _split_range(point_range_m)
-    xyz = frame.points[:, 0:3]  # (N, 3)
-    low_t = xyz.new_tensor(lower)
-    high_t = xyz.new_tensor(upper)
-    point_mask = ((xyz >= low_t) & (xyz < high_t)).all(dim=1)  # (N,)
+    point_mask = points_in_range(frame.points[:, 0:3], point_range_m)  # (N,)
     centres = frame.boxes.centers[:, 0:2]  # (M, 2)
     c_low = centres.new_tensor(lower[0:2])
     c_high = centres.new_tensor(upper[0:2])

@@ -11,9 +11,11 @@ from pathlib import Path
 from typing import Dict, Tuple
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
 from mvfan.config import load_config
+from mvfan.data.transforms import points_in_range
 from mvfan.data.vod import VOD_REFERENCE_CALIB, camera_view_mask
 from mvfan.errors import MvfanError, PathLike
 from mvfan.sim import astyx_format, vod_format
@@ -67,8 +69,7 @@ def _point_range(fmt: str) -> Tuple[float, ...]:
 def in_detection_view(fmt: str, xyz: np.ndarray) -> np.ndarray:
     """(N,) points inside the detection range of the dataset's built-in config (half-open, as the
     range crop) and, for VoD, inside the camera image."""
-    r = _point_range(fmt)
-    mask = ((xyz >= np.asarray(r[:3])) & (xyz < np.asarray(r[3:]))).all(axis=1)
+    mask = points_in_range(torch.from_numpy(np.asarray(xyz, dtype=np.float64)), _point_range(fmt)).numpy()
     return mask & camera_view_mask(xyz, VOD_REFERENCE_CALIB) if fmt == "vod" else mask
 
 
