@@ -51,6 +51,9 @@ def test_inspect_split_summary(capsys, vod_root):
     assert summary["frames_without_points"] == {"count": 1, "examples": ["00003"]}
     assert summary["frames_without_labels"] == {"count": 1, "examples": ["00003"]}
     assert summary["points_per_frame"]["max"] == 40.0
+    assert list(summary["point_features"]) == ["x", "y", "z", "rcs", "v_r", "v_r_comp", "time"]
+    x = summary["point_features"]["x"]
+    assert 0 <= x["min"] <= x["mean"] <= x["max"] <= 50
     code, text, _ = run(capsys, "inspect", "--dataset", "vod", "--root", str(vod_root))
     assert code == 0 and "2 frames" in text and "Car 1" in text and "frames without points: 1 (e.g. 00003)" in text
 

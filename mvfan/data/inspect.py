@@ -6,6 +6,7 @@ from collections import Counter
 from typing import Any, Dict, List, Sequence
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
 from mvfan.data.astyx import AstyxDataset
@@ -44,6 +45,37 @@ def _stats(values: Sequence[float]) -> Dict[str, float]:
     return {"mean": round(float(a.mean()), 2), "min": float(a.min()), "median": float(np.median(a)), "max": float(a.max())}
 
 
+class _FeatureStats:
+    """Min, max and mean of every point column over a split (float64 sums)."""
+
+    def __init__(self) -> None:
+        self.names: Sequence[str] = ()
+        self.n = 0
+        self.total = self.low = self.high = None
+
+    def add(self, frame: Frame) -> None:
+        if frame.num_points == 0:
+            return
+        pts = frame.points.double()
+        if self.total is None:
+            self.names, self.total = frame.feature_names, pts.sum(0)
+            self.low, self.high = pts.min(0).values, pts.max(0).values
+        else:
+            self.total += pts.sum(0)
+            self.low = torch.minimum(self.low, pts.min(0).values)
+            self.high = torch.maximum(self.high, pts.max(0).values)
+        self.n += frame.num_points
+
+    def summary(self) -> Dict[str, Dict[str, float]]:
+        if self.total is None:
+            return {}
+        mean = self.total / self.n
+        return {
+            name: {"min": round(float(lo), 4), "max": round(float(hi), 4), "mean": round(float(m), 4)}
+            for name, lo, hi, m in zip(self.names, self.low, self.high, mean)
+        }
+
+
 def summarize_split(ds: RadarDataset, point_range_m: Sequence[float], progress: bool = True) -> Dict[str, Any]:
     """Frames, points per frame (all and in the detection range), objects per class, empty frames."""
     counts: List[int] = []
@@ -53,9 +85,11 @@ def summarize_split(ds: RadarDataset, point_range_m: Sequence[float], progress: 
     no_points: List[str] = []
     no_labels: List[str] = []
     objects = objects_with_points = 0
+    features = _FeatureStats()
     for i in tqdm(range(len(ds)), desc=f"inspect {ds.split}", unit="frame", disable=not progress, leave=False):
         frame = ds[i]
         counts.append(frame.num_points)
+        features.add(frame)
         in_range.append(int(detection_mask(ds, frame, point_range_m).sum()))
         per_class.update(frame.class_names)
         occlusion.update(frame.occlusion.tolist())
@@ -75,6 +109,7 @@ def summarize_split(ds: RadarDataset, point_range_m: Sequence[float], progress: 
         "points_per_frame": _stats(counts),
         "points_in_range_per_frame": _stats(in_range),
         "point_range_m": list(point_range_m),
+        "point_features": features.summary(),
         "objects_per_class": dict(sorted(per_class.items(), key=lambda kv: (-kv[1], kv[0]))),
         "objects_by_occlusion": {str(k): v for k, v in sorted(occlusion.items())},
         "objects_with_points_share": round(objects_with_points / objects, 4) if objects else 0.0,
@@ -111,6 +146,8 @@ def format_summary(s: Dict[str, Any]) -> str:
         f"{s['root']}  split {s['split']}: {s['frames']} frames, features {' '.join(s['feature_names'])}",
         f"points per frame      mean {ppf['mean']:.1f}  min {ppf['min']:.0f}  median {ppf['median']:.0f}  max {ppf['max']:.0f}",
         f"  in detection range  mean {pir['mean']:.1f}  min {pir['min']:.0f}  median {pir['median']:.0f}  max {pir['max']:.0f}  (range {s['point_range_m']})",
+        "point features        " + ("no points" if not s["point_features"] else "min / mean / max"),
+        *(f"  {k:<19} {v['min']:9.2f} / {v['mean']:9.2f} / {v['max']:9.2f}" for k, v in s["point_features"].items()),
         "objects per class     " + ("  ".join(f"{k} {v}" for k, v in s["objects_per_class"].items()) or "none"),
         "objects by occlusion  " + ("  ".join(f"{k}: {v}" for k, v in s["objects_by_occlusion"].items()) or "none"),
         f"objects with >= 1 point inside: {100 * s['objects_with_points_share']:.1f}%",
