@@ -50,10 +50,6 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
 def _run_simulate(args: argparse.Namespace) -> int:
     from mvfan.sim import write_dataset
 
-    if args.frames < 1:
-        raise MvfanError(f"--frames: expected a positive number, got {args.frames}")
-    if not 0.0 <= args.val_fraction < 1.0:
-        raise MvfanError(f"--val-fraction: expected a value in [0, 1), got {args.val_fraction}")
     summary = write_dataset(
         args.format, args.out, args.frames, scans=args.scans, seed=args.seed, progress=not args.no_progress,
         val_fraction=args.val_fraction, overwrite=args.overwrite,

@@ -15,6 +15,7 @@ from typing import Dict, List
 
 import numpy as np
 
+from mvfan.data.astyx import quaternion_to_yaw
 from mvfan.sim.files import write_atomic
 from mvfan.sim.sensor import Detections
 
@@ -80,13 +81,7 @@ def quaternion_from_matrix(rot: np.ndarray) -> np.ndarray:
 
 def quaternion_yaw(q: np.ndarray) -> np.ndarray:
     """(M,) yaw of ``[w, x, y, z]`` quaternions, computed exactly as the Astyx loader does."""
-    out = []
-    for row in np.asarray(q, dtype=np.float64).reshape(-1, 4):
-        w, x, y, z = (float(v) for v in row)
-        n = math.sqrt(w * w + x * x + y * y + z * z)
-        w, x, y, z = w / n, x / n, y / n, z / n
-        out.append(math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
-    return np.array(out, dtype=np.float64)
+    return np.array([quaternion_to_yaw(row) for row in np.asarray(q, dtype=np.float64).reshape(-1, 4)], dtype=np.float64)
 
 
 def astyx_in_view(boxes: np.ndarray) -> np.ndarray:

@@ -10,11 +10,13 @@ from pathlib import Path
 from typing import List, Sequence
 
 import numpy as np
+import torch
 
 from mvfan.data.kitti_format import (KittiObject, camera_box_corners, camera_to_radar_boxes, format_vod_calib,
                                      objects_to_arrays, parse_kitti_labels, radar_to_camera_boxes)
 from mvfan.data.vod import VOD_FEATURES, VOD_REFERENCE_CALIB
 from mvfan.sim.files import write_atomic
+from mvfan.structures import wrap_angle
 from mvfan.sim.sensor import Detections
 
 VOD_LABEL_RANGE_M = 50.0
@@ -77,7 +79,7 @@ def vod_written_boxes(boxes: np.ndarray, names: Sequence[str]) -> np.ndarray:
     objects = parse_kitti_labels("<simulated label>", vod_label_text(boxes, names, zeros, zeros))
     location, hwl, ry = objects_to_arrays(objects)
     out = camera_to_radar_boxes(location, hwl, ry, VOD_REFERENCE_CALIB)
-    out[:, 6] = np.pi - np.remainder(np.pi - out[:, 6], 2 * np.pi)
+    out[:, 6] = wrap_angle(torch.from_numpy(out[:, 6])).numpy()
     return out
 
 
