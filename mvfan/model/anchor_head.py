@@ -1,0 +1,112 @@
+"""The SSD-style anchor head of SECOND / PointPillars (DESIGN.md sec. 5).
+
+Three 1x1 convs over the backbone's map predict, for each of the K anchors of every location,
+class logits, 7 box residuals (see :mod:`mvfan.model.box_coder`) and direction-bin logits.
+The head is stateless: ``forward`` returns a :class:`HeadOutput`; the loss
+(:mod:`mvfan.model.losses`) and decoding (:mod:`mvfan.model.postprocess`) are separate calls.
+
+Flattening order: ``(row, col, anchor-of-location)``, the layout of
+:class:`mvfan.model.anchors.AnchorGenerator`, so output ``i`` belongs to anchor ``i``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from torch import Tensor, nn
+
+# Focal-loss prior (RetinaNet): every anchor starts at p(object) = 0.01, so the ~10^5
+# background anchors do not swamp the first updates.
+CLS_PRIOR = 0.01
+
+
+@dataclass(frozen=True)
+class HeadOutput:
+    """Raw predictions of the anchor head for a batch.
+
+    Attributes:
+        cls_logits: (B, A_total, num_classes) classification logits (sigmoid per class).
+        box_deltas: (B, A_total, box_code_size) residuals to the anchors.
+        dir_logits: (B, A_total, num_dir_bins) direction-bin logits.
+    """
+
+    cls_logits: Tensor
+    box_deltas: Tensor
+    dir_logits: Tensor
+
+    @property
+    def batch_size(self) -> int:
+        return self.cls_logits.shape[0]
+
+    @property
+    def num_anchors(self) -> int:
+        return self.cls_logits.shape[1]
+
+
+def _flatten(x: Tensor, per_anchor: int) -> Tensor:
+    """(B, K * n, H, W) -> (B, H * W * K, n), anchors in (row, col, k) order."""
+    b = x.shape[0]
+    return x.permute(0, 2, 3, 1).reshape(b, -1, per_anchor)
+
+
+class AnchorHead(nn.Module):
+    """1x1-conv anchor head.
+
+    Args:
+        in_channels: channels of the backbone map (384 for PointPillars).
+        num_classes: detection classes.
+        num_anchors_per_location: K, anchors at every location (classes x rotations).
+        box_code_size: residuals per anchor (7).
+        num_dir_bins: direction bins (2, as SECOND).
+    """
+
+    def __init__(
+        self,
+        *,
+        in_channels: int,
+        num_classes: int,
+        num_anchors_per_location: int,
+        box_code_size: int = 7,
+        num_dir_bins: int = 2,
+    ) -> None:
+        super().__init__()
+        for name, value in (("in_channels", in_channels), ("num_classes", num_classes),
+                            ("num_anchors_per_location", num_anchors_per_location),
+                            ("box_code_size", box_code_size), ("num_dir_bins", num_dir_bins)):
+            if int(value) < 1:
+                raise ValueError(f"AnchorHead: {name} must be >= 1, got {value}")
+        self.num_classes = int(num_classes)
+        self.num_anchors_per_location = int(num_anchors_per_location)
+        self.box_code_size = int(box_code_size)
+        self.num_dir_bins = int(num_dir_bins)
+        k = self.num_anchors_per_location
+        self.conv_cls = nn.Conv2d(in_channels, k * self.num_classes, kernel_size=1)
+        self.conv_box = nn.Conv2d(in_channels, k * self.box_code_size, kernel_size=1)
+        self.conv_dir = nn.Conv2d(in_channels, k * self.num_dir_bins, kernel_size=1)
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        """OpenPCDet's init: cls bias at the focal prior, box weights N(0, 0.001) and bias 0
+        (the first decoded boxes are the anchors)."""
+        nn.init.constant_(self.conv_cls.bias, -math.log((1 - CLS_PRIOR) / CLS_PRIOR))
+        nn.init.normal_(self.conv_box.weight, mean=0.0, std=0.001)
+        nn.init.zeros_(self.conv_box.bias)
+
+    def forward(self, feature: Tensor) -> HeadOutput:
+        """Predict.
+
+        Args:
+            feature: (B, C, H, W) backbone map.
+
+        Returns:
+            :class:`HeadOutput` with A_total = H * W * K, in the input's dtype.
+        """
+        cls = self.conv_cls(feature)  # (B, C, H, W) -> (B, K * num_classes, H, W)
+        box = self.conv_box(feature)  # (B, C, H, W) -> (B, K * 7, H, W)
+        direction = self.conv_dir(feature)  # (B, C, H, W) -> (B, K * num_dir_bins, H, W)
+        return HeadOutput(
+            cls_logits=_flatten(cls, self.num_classes),  # (B, H * W * K, num_classes)
+            box_deltas=_flatten(box, self.box_code_size),  # (B, H * W * K, 7)
+            dir_logits=_flatten(direction, self.num_dir_bins),  # (B, H * W * K, num_dir_bins)
+        )

@@ -1,0 +1,130 @@
+"""Head outputs -> per-frame :class:`mvfan.structures.Detections` (DESIGN.md sec. 5).
+
+Per frame, as OpenPCDet's single-head multi-class anchor head:
+
+1. sigmoid scores; each anchor keeps its best class and that class's score;
+2. boxes decoded from the residuals; the direction classifier picks the half turn
+   (:func:`mvfan.model.box_coder.apply_direction`); yaw wrapped to (-pi, pi];
+3. anchors scoring below ``score_threshold`` (or decoding to a non-finite box) are dropped;
+4. **class-aware NMS**: per class, the top ``nms_pre_max`` boxes by score go through rotated BEV
+   NMS at ``nms_iou_threshold`` (a car never suppresses a pedestrian it overlaps; VoD's 0.01
+   threshold would otherwise wipe out pedestrians next to cars and cyclists on parked bikes);
+5. the survivors of all classes, sorted by score, capped at ``max_detections``.
+"""
+
+from __future__ import annotations
+
+from typing import List, Sequence
+
+import torch
+from torch import Tensor
+
+from mvfan.model.anchor_head import HeadOutput
+from mvfan.model.box_coder import DIR_LIMIT_OFFSET, DIR_OFFSET, ResidualCoder, apply_direction
+from mvfan.ops.nms import rotated_nms
+from mvfan.structures import Boxes3D, Detections, wrap_angle
+
+BEV_COLUMNS = [0, 1, 3, 4, 6]  # (x, y, l, w, yaw) of a (x, y, z, l, w, h, yaw) box
+
+
+def _empty(frame_id: str, classes: Sequence[str], device: torch.device) -> Detections:
+    """``Detections.empty`` on the input's device."""
+    return Detections(
+        frame_id,
+        Boxes3D.empty(dtype=torch.float32, device=device),
+        torch.zeros(0, device=device),
+        torch.zeros(0, dtype=torch.int64, device=device),
+        tuple(classes),
+    )
+
+
+def _frame_detections(
+    cls_logits: Tensor,
+    boxes: Tensor,
+    frame_id: str,
+    classes: Sequence[str],
+    *,
+    score_threshold: float,
+    nms_iou_threshold: float,
+    max_detections: int,
+    nms_pre_max: int,
+) -> Detections:
+    """Threshold + class-aware NMS of one frame.
+
+    Args:
+        cls_logits: (A, C) logits.
+        boxes: (A, 7) float32 decoded boxes, yaw wrapped.
+    """
+    scores, labels = torch.sigmoid(cls_logits.float()).max(dim=1)  # (A,), (A,)
+    keep = (scores >= score_threshold) & torch.isfinite(boxes).all(dim=1) & torch.isfinite(scores)  # (A,)
+    idx = torch.nonzero(keep).reshape(-1)  # (N,)
+    kept: List[Tensor] = []
+    for c in torch.unique(labels[idx]).tolist():
+        cand = idx[labels[idx] == c]  # (N_c,)
+        if cand.numel() > nms_pre_max:
+            cand = cand[torch.topk(scores[cand], nms_pre_max).indices]
+        survivors = rotated_nms(boxes[cand][:, BEV_COLUMNS], scores[cand], nms_iou_threshold, max_detections)
+        kept.append(cand[survivors])
+    if not kept:
+        return _empty(frame_id, classes, boxes.device)
+    final = torch.cat(kept)  # (K,)
+    order = torch.argsort(scores[final], descending=True)[: max_detections]
+    final = final[order]
+    return Detections(frame_id, Boxes3D(boxes[final]), scores[final], labels[final], tuple(classes))
+
+
+def decode_detections(
+    head_output: HeadOutput,
+    anchors: Tensor,
+    frame_ids: Sequence[str],
+    classes: Sequence[str],
+    *,
+    score_threshold: float = 0.1,
+    nms_iou_threshold: float = 0.01,
+    max_detections: int = 500,
+    nms_pre_max: int = 1000,
+    dir_offset: float = DIR_OFFSET,
+    dir_limit_offset: float = DIR_LIMIT_OFFSET,
+    box_coder: ResidualCoder = ResidualCoder(),
+) -> List[Detections]:
+    """Detections of every frame of a batch.
+
+    Args:
+        head_output: (B, A, C) / (B, A, 7) / (B, A, D) predictions (any float dtype).
+        anchors: (A, 7) anchors in the head's layout.
+        frame_ids: the B frame ids.
+        classes: the C detection classes, in the head's order.
+        score_threshold: minimum sigmoid score kept.
+        nms_iou_threshold: BEV IoU above which a lower-scoring box of the same class is suppressed.
+        max_detections: most boxes a frame.
+        nms_pre_max: most boxes a class takes into NMS (the top scores).
+        dir_offset, dir_limit_offset: direction-bin convention (see :mod:`mvfan.model.box_coder`).
+
+    Returns:
+        B :class:`Detections` (radar frame, float32 boxes, yaw in (-pi, pi], scores in [0, 1],
+        sorted by descending score); a frame without detections gets an empty one.
+    """
+    if score_threshold < 0 or not 0 <= nms_iou_threshold <= 1 or max_detections < 1 or nms_pre_max < 1:
+        raise ValueError(
+            f"decode_detections: need score_threshold >= 0, 0 <= nms_iou_threshold <= 1, max_detections >= 1, "
+            f"nms_pre_max >= 1; got {score_threshold}, {nms_iou_threshold}, {max_detections}, {nms_pre_max}"
+        )
+    cls_logits = head_output.cls_logits.detach().float()  # (B, A, C)
+    deltas = head_output.box_deltas.detach().float()  # (B, A, 7)
+    dir_logits = head_output.dir_logits.detach().float()  # (B, A, D)
+    b, a, c = cls_logits.shape
+    if len(frame_ids) != b or anchors.shape[0] != a or len(classes) != c:
+        raise ValueError(
+            f"decode_detections: head output {b} frames x {a} anchors x {c} classes, but {len(frame_ids)} frame ids, "
+            f"{anchors.shape[0]} anchors and {len(classes)} classes {tuple(classes)}"
+        )
+    boxes = box_coder.decode(deltas, anchors.detach().float().to(deltas.device))  # (B, A, 7)
+    dir_bin = dir_logits.argmax(dim=-1)  # (B, A)
+    yaw = apply_direction(
+        boxes[..., 6], dir_bin, num_bins=dir_logits.shape[-1], dir_offset=dir_offset, dir_limit_offset=dir_limit_offset
+    )  # (B, A)
+    boxes = torch.cat([boxes[..., :6], wrap_angle(yaw).unsqueeze(-1)], dim=-1)  # (B, A, 7)
+    settings = dict(
+        score_threshold=score_threshold, nms_iou_threshold=nms_iou_threshold, max_detections=max_detections, nms_pre_max=nms_pre_max
+    )
+    return [_frame_detections(cls_logits[i], boxes[i], frame_ids[i], classes, **settings) for i in range(b)]
