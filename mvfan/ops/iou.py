@@ -77,9 +77,11 @@ def _clip(poly: Tensor, count: Tensor, e0: Tensor, e1: Tensor, width: int) -> Tu
     cut = poly + t * (nxt_pt - poly)  # (P, K, 2)
     cand = torch.stack([poly, cut], dim=2).reshape(poly.shape[0], 2 * k, 2)  # (P, 2K, 2)
     mask = torch.stack([keep_cur, crossing], dim=2).reshape(poly.shape[0], 2 * k)  # (P, 2K)
-    order = torch.argsort((~mask).to(torch.int8), dim=1, stable=True)[:, :width]  # valid first
-    out = torch.gather(cand, 1, order[..., None].expand(-1, -1, 2))  # (P, width, 2)
-    return out, mask.sum(dim=1)
+    # Compact the emitted vertices to the front, in order; the rest go to a spare slot.
+    target = torch.where(mask, mask.cumsum(dim=1) - 1, torch.full_like(slot.repeat(1, 2), width))  # (P, 2K)
+    out = cand.new_zeros((poly.shape[0], width + 1, 2))
+    out.scatter_(1, target.clamp(max=width)[..., None].expand(-1, -1, 2), cand)
+    return out[:, :width], mask.sum(dim=1)
 
 
 def _polygon_area(poly: Tensor, count: Tensor) -> Tensor:

@@ -1,0 +1,47 @@
+"""What both protocols share: selecting one class's boxes, and the result container."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, Optional
+
+import numpy as np
+
+from mvfan.errors import MvfanError, PathLike
+from mvfan.eval.boxes import EvalBoxes
+from mvfan.eval.kitti_ap import MatchInput
+
+
+def match_input(gt: EvalBoxes, dt: EvalBoxes, overlaps: np.ndarray, gt_flags: np.ndarray, dt_flags: np.ndarray,
+                dontcare_overlaps: Optional[np.ndarray] = None) -> MatchInput:
+    """One frame's MatchInput, leaving out the boxes flagged -1 (they never take part)."""
+    g = np.nonzero(gt_flags != -1)[0]
+    d = np.nonzero(dt_flags != -1)[0]
+    return MatchInput(
+        overlaps=overlaps[np.ix_(d, g)], gt_flags=gt_flags[g], dt_flags=dt_flags[d], dt_scores=dt.scores[d],
+        gt_alpha=gt.alpha[g], dt_alpha=dt.alpha[d],
+        dontcare_overlaps=None if dontcare_overlaps is None else dontcare_overlaps[d],
+    )
+
+
+@dataclass(frozen=True)
+class ProtocolResult:
+    """An evaluation's figures.
+
+    ``metrics`` is the stable JSON layout of docs/evaluation.md (percentages, as printed);
+    ``num_valid_gt[region_or_level][class]`` counts the ground truth that is not ignored.
+    """
+
+    protocol: str
+    metrics: Dict[str, Dict[str, Dict[str, Dict[str, float]]]]
+    num_valid_gt: Dict[str, Dict[str, int]]
+    num_frames: int
+    notes: tuple = field(default_factory=tuple)
+
+    def write_json(self, path: PathLike) -> None:
+        try:
+            Path(path).write_text(json.dumps(self.metrics, indent=2) + "\n", encoding="utf-8")
+        except OSError as exc:
+            raise MvfanError(f"cannot write {path}: {exc.strerror or exc}") from exc

@@ -1,0 +1,111 @@
+"""The View-of-Delft protocol (the official devkit's `vod/evaluation`), docs/evaluation.md.
+
+Camera-frame labels and detection files; Car / Pedestrian / Cyclist; 2D 0.7 / 0.5 / 0.5 (AOS),
+BEV and 3D 0.5 / 0.25 / 0.25; one difficulty level with the 40 px height rules; two regions,
+the entire annotated area and the driving corridor.
+"""
+
+from __future__ import annotations
+
+from typing import Dict, Mapping, Sequence, Tuple
+
+import numpy as np
+import torch
+
+from mvfan.errors import MvfanError
+from mvfan.eval.boxes import EvalBoxes, compute_overlaps
+from mvfan.eval.kitti_ap import evaluate_curve
+from mvfan.eval.protocol import ProtocolResult, match_input
+from mvfan.ops.iou import box2d_iou
+
+VOD_EVAL_CLASSES = ("Car", "Pedestrian", "Cyclist")
+VOD_MIN_OVERLAP = {"2d": (0.7, 0.5, 0.5), "bev": (0.5, 0.25, 0.25), "3d": (0.5, 0.25, 0.25)}
+VOD_REGIONS = ("entire_area", "driving_corridor")
+MIN_HEIGHT_PX = 40.0
+# Driving corridor, camera frame, bottom-centre location: -4 <= x <= 4 and z <= 25 (metres).
+CORRIDOR_X_M = 4.0
+CORRIDOR_Z_M = 25.0
+# kitti-object-eval-python's neighbour classes, kept as in the devkit: they are ignored, not FPs.
+NEIGHBOUR_CLASSES = {"car": "van", "pedestrian": "person_sitting"}
+
+
+def outside_corridor(location: np.ndarray) -> np.ndarray:
+    """(N,) True for camera-frame locations (N, 3) outside the driving corridor."""
+    return (location[:, 0] < -CORRIDOR_X_M) | (location[:, 0] > CORRIDOR_X_M) | (location[:, 2] > CORRIDOR_Z_M)
+
+
+def vod_flags(gt: EvalBoxes, dt: EvalBoxes, class_name: str, region: str) -> Tuple[np.ndarray, np.ndarray]:
+    """Ignore flags (0 valid, 1 ignored, -1 other) of one frame's ground truth and detections."""
+    cls = class_name.lower()
+    gt_names, dt_names = gt.lower_names, dt.lower_names
+    same = gt_names == cls
+    neighbour = gt_names == NEIGHBOUR_CLASSES.get(cls, "\0")
+    ignore = gt.heights() <= MIN_HEIGHT_PX
+    dt_ignore = np.abs(dt.heights()) < MIN_HEIGHT_PX
+    if region == "driving_corridor":
+        ignore = ignore | outside_corridor(gt.location)
+        dt_ignore = dt_ignore | outside_corridor(dt.location)
+    gt_flags = np.where(same & ~ignore, 0, np.where(neighbour | (same & ignore), 1, -1)).astype(np.int64)
+    # As in the devkit, a detection below the height limit is ignored whatever its class.
+    dt_flags = np.where(dt_ignore, 1, np.where(dt_names == cls, 0, -1)).astype(np.int64)
+    return gt_flags, dt_flags
+
+
+def _dontcare(gt: EvalBoxes, dt: EvalBoxes) -> np.ndarray:
+    """(D, C) overlap of detections with the frame's DontCare boxes, over the detection's area."""
+    dc = np.array([n == "DontCare" for n in gt.names], dtype=bool)
+    return box2d_iou(torch.from_numpy(dt.bbox), torch.from_numpy(gt.bbox[dc]), criterion=0).numpy()
+
+
+def _compute_aos(dt_frames: Sequence[EvalBoxes]) -> bool:
+    """The devkit computes AOS when the first non-empty detection frame has a real alpha."""
+    for dt in dt_frames:
+        if len(dt):
+            return bool(dt.alpha[0] != -10)
+    return False
+
+
+def evaluate_vod(gt: Mapping[str, EvalBoxes], dt: Mapping[str, EvalBoxes], classes: Sequence[str] = VOD_EVAL_CLASSES) -> ProtocolResult:
+    """Evaluate detections (camera frame) against ground truth with the VoD protocol.
+
+    The frame set is the detection frames, as in the devkit; each must have ground truth.
+    """
+    missing = [f for f in dt if f not in gt]
+    if missing:
+        raise MvfanError(f"{len(missing)} detection frames have no ground truth, e.g. {missing[:5]}")
+    frame_ids = sorted(dt)
+    gts, dts = [gt[f] for f in frame_ids], [dt[f] for f in frame_ids]
+    overlaps = compute_overlaps(dts, gts)
+    dontcare = [_dontcare(g, d) for g, d in zip(gts, dts)]
+    compute_aos = _compute_aos(dts)
+    metrics: Dict[str, dict] = {}
+    counts: Dict[str, Dict[str, int]] = {}
+    for region in VOD_REGIONS:
+        metrics[region], counts[region] = {}, {}
+        for ci, cls in enumerate(classes):
+            flags = [vod_flags(g, d, cls, region) for g, d in zip(gts, dts)]
+            entry = {}
+            for metric, key in (("3d", "3d"), ("bev", "bev"), ("2d", "aos")):
+                inputs = [
+                    match_input(g, d, ov[metric], gf, df, dc if metric == "2d" else None)
+                    for g, d, ov, (gf, df), dc in zip(gts, dts, overlaps, flags, dontcare)
+                ]
+                curve = evaluate_curve(inputs, _min_overlap(metric, cls, ci), compute_aos=metric == "2d" and compute_aos)
+                if metric == "2d":
+                    entry["aos"] = {"r11": curve.aos_r11, "r40": curve.aos_r40}
+                else:
+                    entry[key] = {"r11": curve.ap_r11, "r40": curve.ap_r40}
+                counts[region][cls] = curve.num_valid_gt
+            metrics[region][cls] = entry
+        metrics[region]["mAP"] = {
+            m: {r: float(np.mean([metrics[region][c][m][r] for c in classes])) for r in ("r11", "r40")}
+            for m in ("3d", "bev", "aos")
+        }
+    notes = () if compute_aos else ("detections carry no alpha (-10): AOS is not computed and reads 0",)
+    return ProtocolResult("vod", metrics, counts, len(frame_ids), notes)
+
+
+def _min_overlap(metric: str, cls: str, index: int) -> float:
+    table = VOD_MIN_OVERLAP[metric]
+    names = [c.lower() for c in VOD_EVAL_CLASSES]
+    return table[names.index(cls.lower())] if cls.lower() in names else table[min(index, len(table) - 1)]
