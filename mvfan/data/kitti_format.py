@@ -179,14 +179,18 @@ class KittiObject:
         return " ".join(fields)
 
 
-def parse_label_line(raw: str, path: PathLike, number: int) -> KittiObject:
+def parse_label_line(raw: str, path: PathLike, number: int, *, allow_unknown_occlusion: bool = False) -> KittiObject:
+    """One label line. ``allow_unknown_occlusion`` also accepts occlusion -1, as KITTI /
+    OpenPCDet detection (result) files write it."""
     tokens = raw.split()
     if len(tokens) not in (15, 16):
         raise DataFormatError(path, f"expected 15 or 16 space-separated fields ({' '.join(LABEL_FIELDS)}), got {len(tokens)}", line=number)
     nums = [parse_float(tok, path, number, LABEL_FIELDS[i]) for i, tok in enumerate(tokens) if i >= 3]
     occluded = parse_float(tokens[2], path, number, "occluded")
-    if occluded != int(occluded) or int(occluded) not in (0, 1, 2, 3):
-        raise DataFormatError(path, f"expected an occlusion level 0, 1, 2 (or 3), got {tokens[2]!r}", line=number, field="occluded")
+    levels = (-1, 0, 1, 2, 3) if allow_unknown_occlusion else (0, 1, 2, 3)
+    if occluded != int(occluded) or int(occluded) not in levels:
+        expected = "-1 (unknown), 0, 1, 2 or 3" if allow_unknown_occlusion else "0, 1, 2 (or 3)"
+        raise DataFormatError(path, f"expected an occlusion level {expected}, got {tokens[2]!r}", line=number, field="occluded")
     h, w, l = nums[5], nums[6], nums[7]
     for name, value in (("h", h), ("w", w), ("l", l)):
         if value <= 0:
