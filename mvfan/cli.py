@@ -23,6 +23,8 @@ subcommands:
   inspect    summarise a dataset split, or show one frame's points and boxes
   configs    list the built-in configs
   config     print a resolved config (built-in name or YAML file, with --set overrides)
+  evaluate   score a folder of detection files with the official VoD or Astyx protocol
+  perturb    write a detection folder from a split's ground truth with noise, misses and false positives
 
 Run `mvfan SUBCOMMAND --help` for the options of each.
 """
@@ -125,6 +127,69 @@ def _run_config(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_evaluate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "evaluate",
+        help="score detection files with the official VoD or Astyx protocol",
+        description="Score a folder of detection files (one per frame, docs/detection_files.md) against a split's "
+        "ground truth with the official protocol (docs/evaluation.md): VoD prints 3D AP, BEV AP and AOS per class "
+        "and their mean for the entire annotated area and the driving corridor; Astyx prints Car 3D and BEV AP for "
+        "easy, moderate and hard. AP|R11 first, AP|R40 in brackets, percentages.",
+    )
+    p.add_argument("--dataset", choices=("vod", "astyx"), required=True)
+    p.add_argument("--data-root", required=True, help="dataset root holding the split list and the ground truth")
+    p.add_argument("--split", default="val", help="split whose ground truth is used (default val)")
+    p.add_argument("--pred-dir", required=True, help="folder of detection files: VoD <id>.txt (KITTI, camera frame), Astyx <id>.json")
+    p.add_argument("--json", dest="json_file", metavar="FILE", help="also write the full results as JSON (layout in docs/evaluation.md)")
+    p.add_argument("--openpcdet-compat", action="store_true", help="Astyx: add the RPFA-Net pipeline's 2D height filter")
+    p.set_defaults(run=_run_evaluate)
+
+
+def _run_evaluate(args: argparse.Namespace) -> int:
+    from mvfan.eval.report import format_result
+    from mvfan.eval.run import evaluate_prediction_dir
+
+    result = evaluate_prediction_dir(args.dataset, args.data_root, args.pred_dir, split=args.split,
+                                     openpcdet_compat=args.openpcdet_compat)
+    print(format_result(result))
+    if args.json_file:
+        result.write_json(args.json_file)
+    return 0
+
+
+def _add_perturb(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "perturb",
+        help="write perturbed detections from a split's ground truth (to test an evaluation pipeline)",
+        description="Write a detection folder from a split's ground truth: each object is kept with probability "
+        "1 - miss rate and jittered (centre, size, yaw), with a score that falls with the jitter, plus random false "
+        "positives. Works on simulated and real data; deterministic for a seed.",
+    )
+    p.add_argument("--dataset", choices=("vod", "astyx"), required=True)
+    p.add_argument("--data-root", required=True)
+    p.add_argument("--split", default="val")
+    p.add_argument("--out", required=True, help="output folder (created; must be empty unless --overwrite)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--miss-rate", type=float, default=0.1)
+    p.add_argument("--false-positives", type=float, default=1.0, help="mean false positives per frame (default 1)")
+    p.add_argument("--center-sigma", type=float, default=0.2, help="centre jitter, metres (default 0.2)")
+    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(run=_run_perturb)
+
+
+def _run_perturb(args: argparse.Namespace) -> int:
+    from mvfan.sim.detections import write_perturbed_detections
+
+    summary = write_perturbed_detections(
+        args.dataset, args.data_root, args.split, args.out, seed=args.seed, miss_rate=args.miss_rate,
+        false_positives_per_frame=args.false_positives, center_sigma_m=args.center_sigma,
+        progress=not args.no_progress, overwrite=args.overwrite,
+    )
+    print(summary.format())
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mvfan", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--version", action="version", version=f"mvfan {__version__}")
@@ -132,6 +197,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_simulate(sub)
     _add_inspect(sub)
     _add_configs(sub)
+    _add_evaluate(sub)
+    _add_perturb(sub)
     return parser
 
 

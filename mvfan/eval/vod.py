@@ -57,14 +57,6 @@ def _dontcare(gt: EvalBoxes, dt: EvalBoxes) -> np.ndarray:
     return box2d_iou(torch.from_numpy(dt.bbox), torch.from_numpy(gt.bbox[dc]), criterion=0).numpy()
 
 
-def _compute_aos(dt_frames: Sequence[EvalBoxes]) -> bool:
-    """The devkit computes AOS when the first non-empty detection frame has a real alpha."""
-    for dt in dt_frames:
-        if len(dt):
-            return bool(dt.alpha[0] != -10)
-    return False
-
-
 def evaluate_vod(gt: Mapping[str, EvalBoxes], dt: Mapping[str, EvalBoxes], classes: Sequence[str] = VOD_EVAL_CLASSES) -> ProtocolResult:
     """Evaluate detections (camera frame) against ground truth with the VoD protocol.
 
@@ -77,7 +69,6 @@ def evaluate_vod(gt: Mapping[str, EvalBoxes], dt: Mapping[str, EvalBoxes], class
     gts, dts = [gt[f] for f in frame_ids], [dt[f] for f in frame_ids]
     overlaps = compute_overlaps(dts, gts)
     dontcare = [_dontcare(g, d) for g, d in zip(gts, dts)]
-    compute_aos = _compute_aos(dts)
     metrics: Dict[str, dict] = {}
     counts: Dict[str, Dict[str, int]] = {}
     for region in VOD_REGIONS:
@@ -90,7 +81,8 @@ def evaluate_vod(gt: Mapping[str, EvalBoxes], dt: Mapping[str, EvalBoxes], class
                     match_input(g, d, ov[metric], gf, df, dc if metric == "2d" else None)
                     for g, d, ov, (gf, df), dc in zip(gts, dts, overlaps, flags, dontcare)
                 ]
-                curve = evaluate_curve(inputs, _min_overlap(metric, cls, ci), compute_aos=metric == "2d" and compute_aos)
+                # The devkit always computes AOS (its "alpha == -10" check sets True either way).
+                curve = evaluate_curve(inputs, _min_overlap(metric, cls, ci), compute_aos=metric == "2d")
                 if metric == "2d":
                     entry["aos"] = {"r11": curve.aos_r11, "r40": curve.aos_r40}
                 else:
@@ -101,8 +93,7 @@ def evaluate_vod(gt: Mapping[str, EvalBoxes], dt: Mapping[str, EvalBoxes], class
             m: {r: float(np.mean([metrics[region][c][m][r] for c in classes])) for r in ("r11", "r40")}
             for m in ("3d", "bev", "aos")
         }
-    notes = () if compute_aos else ("detections carry no alpha (-10): AOS is not computed and reads 0",)
-    return ProtocolResult("vod", metrics, counts, len(frame_ids), notes)
+    return ProtocolResult("vod", metrics, counts, len(frame_ids))
 
 
 def _min_overlap(metric: str, cls: str, index: int) -> float:

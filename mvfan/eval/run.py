@@ -1,0 +1,88 @@
+"""Evaluate a folder of detection files against a dataset split (what `mvfan evaluate` runs)."""
+
+from __future__ import annotations
+
+import sys
+from typing import Dict, Optional
+
+from mvfan.data.astyx import AstyxDataset, astyx_objects_to_boxes
+from mvfan.data.vod import VodDataset
+from mvfan.errors import MvfanError, PathLike
+from mvfan.eval.astyx import astyx_eval_boxes, evaluate_astyx
+from mvfan.eval.boxes import EvalBoxes
+from mvfan.eval.detection_files import read_astyx_dir, read_kitti_dir
+from mvfan.eval.protocol import ProtocolResult
+from mvfan.eval.vod import evaluate_vod
+
+__all__ = ["evaluate_prediction_dir", "load_ground_truth"]
+
+
+def _check_frames(pred_ids, split_ids, pred_dir: PathLike, split: str) -> tuple:
+    """Detections may only name frames of the split; split frames without a file are left out."""
+    known = set(split_ids)
+    unknown = [f for f in pred_ids if f not in known]
+    if unknown:
+        raise MvfanError(
+            f"{pred_dir}: {len(unknown)} detection files name frames that are not in split {split!r} "
+            f"(no ground truth), e.g. {', '.join(unknown[:5])}"
+        )
+    absent = [f for f in split_ids if f not in set(pred_ids)]
+    if absent:
+        return (f"{len(absent)} of the {len(split_ids)} frames of split {split!r} have no detection file and are not "
+                f"evaluated (the devkit evaluates the files present), e.g. {', '.join(absent[:3])}",)
+    return ()
+
+
+def load_ground_truth(dataset: str, data_root: PathLike, split: str, frame_ids=None, with_calib: bool = False) -> Dict[str, EvalBoxes]:
+    """Ground truth of a split (or of some of its frames) in the evaluator's form."""
+    if dataset == "vod":
+        ds = VodDataset(data_root, split)
+        ids = ds.frame_ids if frame_ids is None else frame_ids
+        return {f: EvalBoxes.from_kitti(ds.load_labels(f)) for f in ids}
+    ds = AstyxDataset(data_root, split)
+    ids = ds.frame_ids if frame_ids is None else frame_ids
+    out = {}
+    for f in ids:
+        objects = ds.load_objects(f)
+        calib = ds.load_calib(f) if with_calib else None
+        out[f] = astyx_eval_boxes([o.classname for o in objects], astyx_objects_to_boxes(objects),
+                                  occlusion=[o.occlusion for o in objects], calib=calib)
+    return out
+
+
+def evaluate_prediction_dir(dataset: str, data_root: PathLike, pred_dir: PathLike, split: str = "val",
+                            openpcdet_compat: bool = False, warn=None) -> ProtocolResult:
+    """Score the detection files of ``pred_dir`` with the dataset's official protocol.
+
+    Args:
+        dataset: ``"vod"`` (KITTI label files, camera frame) or ``"astyx"`` (JSON, radar frame).
+        data_root: the dataset root holding the split list and the ground truth.
+        pred_dir: one detection file per frame (docs/detection_files.md).
+        split: the split whose ground truth is used; every detection file must name one of its frames.
+        openpcdet_compat: Astyx only, see docs/evaluation.md.
+        warn: called with each note (default: print to stderr).
+    """
+    warn = warn or (lambda text: print(f"mvfan evaluate: {text}", file=sys.stderr))
+    if dataset == "vod":
+        if openpcdet_compat:
+            raise MvfanError("--openpcdet-compat applies to the Astyx protocol only")
+        split_ids = VodDataset(data_root, split).frame_ids
+        predictions = read_kitti_dir(pred_dir, require_score=True)
+        for note in _check_frames(list(predictions), split_ids, pred_dir, split):
+            warn(note)
+        gt = load_ground_truth("vod", data_root, split, frame_ids=list(predictions))
+        dt = {f: EvalBoxes.from_kitti(objs) for f, objs in predictions.items()}
+        return evaluate_vod(gt, dt)
+    if dataset != "astyx":
+        raise MvfanError(f"unknown dataset {dataset!r}; expected vod or astyx")
+    ds = AstyxDataset(data_root, split)
+    predictions = read_astyx_dir(pred_dir, require_score=True)
+    for note in _check_frames(list(predictions), ds.frame_ids, pred_dir, split):
+        warn(note)
+    gt = load_ground_truth("astyx", data_root, split, frame_ids=list(predictions), with_calib=openpcdet_compat)
+    dt = {}
+    for f, objs in predictions.items():
+        calib: Optional[object] = ds.load_calib(f) if openpcdet_compat else None
+        dt[f] = astyx_eval_boxes([o.classname for o in objs], astyx_objects_to_boxes(objs),
+                                 scores=[o.score for o in objs], calib=calib)
+    return evaluate_astyx(gt, dt, openpcdet_compat=openpcdet_compat)
