@@ -1,0 +1,217 @@
+"""Multi-View feature extraction, one view at a time (Sec. 3.2, DESIGN.md sec. 2).
+
+``ViewEncoder`` runs, for the BEV or the cylinder view: pillarize -> decorate -> PFN -> scatter to
+a dense pseudo-image -> a small ResNet -> gather back to pillars -> copy to points (Eq.
+pillar_to_point_feature). The ResNet has three stages in series, at strides 1, 2 and 4 relative to
+the canvas, one BasicBlock each (the strided blocks downsample with a stride-2 3x3 conv and a 1x1
+stride-2 shortcut); each stage's output is brought back to the canvas size by a ConvTranspose2d
+with kernel = stride (a 1x1 conv for the stride-1 stage; cropped to the canvas for odd sizes), each
+followed by BN + ReLU, and the three are summed (no activation after the sum). The upsampling and
+the sum are evaluated at the pillars' pixels only (see :class:`MultiScaleResNet`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import List, Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from mvfan.model.pfn import PillarFeatureNet, PointBatchNorm1d, cylinder_coords, decorate_bev, decorate_cylinder, decorated_channels
+from mvfan.ops.pillarize import Pillars, pillar_to_points, pillarize, scatter_to_canvas
+from mvfan.structures import GridSpec
+
+_BN_EPS = 1e-3
+_BN_MOMENTUM = 0.01
+
+
+@dataclass(frozen=True)
+class ViewFeatures:
+    """What one view hands on.
+
+    Attributes:
+        point_features: (N, out_channels) float, every point's copy of its pillar's ResNet feature
+            (the PFN feature when the ResNet is off).
+        pillar_features: (P, pfn_channels) float, the PFN output, before the ResNet.
+        pillars: the pillars of this view.
+        canvas: (B, pfn_channels, H, W) float, the PFN pseudo-image (zeros where no pillar).
+    """
+
+    point_features: Tensor
+    pillar_features: Tensor
+    pillars: Pillars
+    canvas: Tensor
+
+
+class BasicBlock(nn.Module):
+    """ResNet BasicBlock: conv3x3(stride)-BN-ReLU-conv3x3-BN + shortcut, ReLU. (B, C_in, H, W) -> (B, C_out, ceil(H/s), ceil(W/s))."""
+
+    def __init__(self, in_channels: int, out_channels: int, stride: int = 1) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(in_channels, out_channels, kernel_size=3, stride=stride, padding=1, bias=False)
+        self.bn1 = nn.BatchNorm2d(out_channels, eps=_BN_EPS, momentum=_BN_MOMENTUM)
+        self.conv2 = nn.Conv2d(out_channels, out_channels, kernel_size=3, stride=1, padding=1, bias=False)
+        self.bn2 = nn.BatchNorm2d(out_channels, eps=_BN_EPS, momentum=_BN_MOMENTUM)
+        self.shortcut: nn.Module = nn.Identity()
+        if stride != 1 or in_channels != out_channels:
+            self.shortcut = nn.Sequential(
+                nn.Conv2d(in_channels, out_channels, kernel_size=1, stride=stride, bias=False),
+                nn.BatchNorm2d(out_channels, eps=_BN_EPS, momentum=_BN_MOMENTUM),
+            )
+
+    def forward(self, x: Tensor) -> Tensor:
+        # In-place activations on fresh intermediates only (as torchvision's ResNet); x is untouched.
+        y = F.relu(self.bn1(self.conv1(x)), inplace=True)  # (B, C_in, H, W) -> (B, C_out, H', W')
+        y = self.bn2(self.conv2(y))  # (B, C_out, H', W')
+        y += self.shortcut(x)  # (B, C_out, H', W')
+        return F.relu(y, inplace=True)  # (B, C_out, H', W')
+
+
+class MultiScaleResNet(nn.Module):
+    """BasicBlock stages in series; each stage upsampled back to the canvas, BN + ReLU, and summed.
+
+    The upsampling of a stage at stride s is a ConvTranspose2d with kernel = stride = s (a 1x1 conv
+    for s = 1), so every output pixel depends on one pixel of the stage's map. The view encoder only
+    needs the output at its pillars' pixels, so :meth:`at_pillars` gathers first and applies the
+    per-pixel weights there; in evaluation this equals :meth:`dense` followed by a gather. While
+    training, the BN of the upsampling paths then takes its statistics over the pillars (the pixels
+    that are used) instead of the whole, mostly empty, canvas.
+
+    Args:
+        in_channels: canvas channels.
+        stage_channels: output width of each stage.
+        strides: cumulative stride of each stage relative to the canvas; non-decreasing, each a whole
+            multiple of the previous one (default 1, 2, 4).
+        out_channels: width of the summed output.
+    """
+
+    def __init__(self, in_channels: int, stage_channels: Sequence[int], strides: Sequence[int], out_channels: int) -> None:
+        super().__init__()
+        stage_channels, strides = tuple(stage_channels), tuple(strides)
+        if len(stage_channels) != len(strides) or not strides:
+            raise ValueError(f"need one stride per ResNet stage, got strides {strides} and channels {stage_channels}")
+        previous, width = 1, in_channels
+        self.strides = strides
+        self.stages = nn.ModuleList()
+        self.ups = nn.ModuleList()
+        self.up_norms = nn.ModuleList()
+        for channels, stride in zip(stage_channels, strides):
+            if stride < previous or stride % previous != 0:
+                raise ValueError(f"ResNet strides must be non-decreasing, each a multiple of the previous, got {strides}")
+            self.stages.append(BasicBlock(width, channels, stride=stride // previous))
+            self.ups.append(nn.ConvTranspose2d(channels, out_channels, kernel_size=stride, stride=stride, bias=False))
+            self.up_norms.append(PointBatchNorm1d(out_channels, eps=_BN_EPS, momentum=_BN_MOMENTUM))
+            previous, width = stride, channels
+
+    def stage_maps(self, canvas: Tensor) -> List[Tensor]:
+        """(B, C_in, H, W) -> the stage outputs, stage s of shape (B, C_s, ceil(H / s), ceil(W / s))."""
+        x = canvas.contiguous(memory_format=torch.channels_last)  # faster convs on CPU and GPU
+        maps = []
+        for stage in self.stages:
+            x = stage(x)  # (B, C_s, ceil(H / s), ceil(W / s))
+            maps.append(x)
+        return maps
+
+    def at_pillars(self, canvas: Tensor, pillars: Pillars) -> Tensor:
+        """(B, C_in, H, W) canvas -> (P, out_channels) summed multi-scale features at the pillars' pixels."""
+        if tuple(canvas.shape[-2:]) != tuple(pillars.canvas_hw) or canvas.shape[0] != pillars.batch_size:
+            raise ValueError(f"canvas {tuple(canvas.shape)} does not match the pillars' ({pillars.batch_size}, C, {pillars.canvas_hw})")
+        rc = pillars.pillar_rc  # (P, 2) canvas row, column
+        out = None
+        for x, up, norm, s in zip(self.stage_maps(canvas), self.ups, self.up_norms, self.strides):
+            feat = x[pillars.pillar_batch, :, rc[:, 0] // s, rc[:, 1] // s]  # (P, C_s) the stage pixel above
+            weight = up.weight.flatten(2).to(feat.dtype)  # (C_s, out, s * s)
+            sub = ((rc[:, 0] % s) * s + rc[:, 1] % s)  # (P,) position inside the s x s output patch
+            every = (feat @ weight.flatten(1)).view(-1, weight.shape[1], s * s)  # (P, out, s * s)
+            y = every.gather(2, sub.view(-1, 1, 1).expand(-1, weight.shape[1], 1)).squeeze(2)  # (P, out)
+            y = F.relu(norm(y))  # (P, out)
+            out = y if out is None else out + y
+        return out
+
+    def dense(self, canvas: Tensor) -> Tensor:
+        """(B, C_in, H, W) -> (B, out_channels, H, W), the whole multi-scale map (odd sizes cropped exactly)."""
+        h, w = canvas.shape[-2:]
+        out = None
+        for x, up, norm in zip(self.stage_maps(canvas), self.ups, self.up_norms):
+            y = up(x)[..., :h, :w]  # (B, out, >= H, >= W) -> (B, out, H, W)
+            y = F.relu(F.batch_norm(y, norm.running_mean, norm.running_var, norm.weight, norm.bias, self.training, norm.momentum, norm.eps))
+            out = y if out is None else out + y
+        return out
+
+
+class ViewEncoder(nn.Module):
+    """Point features of one view (BEV or cylinder), Sec. 3.2.
+
+    Args:
+        grid: the view's grid. BEV: axes (x, y, z), shape (nx, ny, 1). Cylinder: axes (rho, phi, z),
+            shape (1, nphi, nz).
+        view: "bev" or "cylinder".
+        num_point_features: C, the raw feature columns handed to ``forward``.
+        pfn_channels: PFN output width (the canvas channels).
+        resnet_strides: cumulative stride of each ResNet stage.
+        resnet_channels: width of each ResNet stage.
+        out_channels: width of the point features (the summed ResNet output).
+        max_points_per_pillar: PFN cap per pillar; points beyond it still get their pillar's feature.
+        use_resnet: False skips the pseudo-image ResNet; the point features are then the PFN pillar
+            features, so ``out_channels`` must equal ``pfn_channels``.
+    """
+
+    def __init__(
+        self,
+        grid: GridSpec,
+        view: str,
+        num_point_features: int,
+        pfn_channels: int = 64,
+        resnet_strides: Sequence[int] = (1, 2, 4),
+        resnet_channels: Sequence[int] = (64, 64, 64),
+        out_channels: int = 64,
+        max_points_per_pillar: int = 10,
+        use_resnet: bool = True,
+    ) -> None:
+        super().__init__()
+        if view not in ("bev", "cylinder"):
+            raise ValueError(f"view must be 'bev' or 'cylinder', got {view!r}")
+        if not use_resnet and out_channels != pfn_channels:
+            raise ValueError(f"without the ResNet out_channels ({out_channels}) must equal pfn_channels ({pfn_channels})")
+        if max_points_per_pillar < 1:
+            raise ValueError(f"max_points_per_pillar must be >= 1, got {max_points_per_pillar}")
+        self.grid = grid
+        self.view = view
+        self.num_point_features = num_point_features
+        self.out_channels = out_channels
+        self.max_points_per_pillar = max_points_per_pillar
+        self.pfn = PillarFeatureNet(decorated_channels(num_point_features, view), pfn_channels)
+        self.resnet = MultiScaleResNet(pfn_channels, resnet_channels, resnet_strides, out_channels) if use_resnet else None
+
+    def forward(self, xyz: Tensor, features: Tensor, offsets: Tensor) -> ViewFeatures:
+        """Encode the packed points of B frames.
+
+        Args:
+            xyz: (N, 3) float positions (x, y, z), radar frame, metres.
+            features: (N, C) float raw point features, C = ``num_point_features``.
+            offsets: (B+1,) int64 frame offsets (empty frames allowed).
+
+        Returns:
+            :class:`ViewFeatures`; ``point_features`` is (N, out_channels).
+        """
+        if xyz.dim() != 2 or xyz.shape[1] != 3:
+            raise ValueError(f"xyz must be (N, 3), got {tuple(xyz.shape)}")
+        if features.shape != (xyz.shape[0], self.num_point_features):
+            raise ValueError(f"features must be ({xyz.shape[0]}, {self.num_point_features}), got {tuple(features.shape)}")
+        if self.view == "bev":
+            pillars = pillarize(xyz, offsets, self.grid, max_points_per_pillar=self.max_points_per_pillar)
+            decorated = decorate_bev(xyz, features, pillars)  # (N, C + 5)
+        else:
+            cyl = cylinder_coords(xyz)  # (N, 3)
+            pillars = pillarize(cyl, offsets, self.grid, max_points_per_pillar=self.max_points_per_pillar)
+            decorated = decorate_cylinder(xyz, cyl, features, pillars)  # (N, C + 8)
+        pillar_features = self.pfn(decorated, pillars)  # (N, C') -> (P, pfn)
+        canvas = scatter_to_canvas(pillar_features, pillars)  # (P, pfn) -> (B, pfn, H, W)
+        if self.resnet is None:
+            pillar_out = pillar_features  # (P, pfn)
+        else:
+            pillar_out = self.resnet.at_pillars(canvas, pillars)  # (B, pfn, H, W) -> (P, out)
+        point_features = pillar_to_points(pillar_out, pillars)  # (P, out) -> (N, out)
+        return ViewFeatures(point_features=point_features, pillar_features=pillar_features, pillars=pillars, canvas=canvas)
