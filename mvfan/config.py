@@ -14,7 +14,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Literal, Mapping, Sequence, Tuple
+from typing import Any, Dict, List, Literal, Mapping, Optional, Sequence, Tuple
 
 import yaml
 
@@ -23,7 +23,7 @@ from mvfan.errors import ConfigError, PathLike
 from mvfan.structures import GridSpec
 
 __all__ = [
-    "AugmentConfig", "Config", "DataConfig", "GridConfig", "CONFIG_DIR", "builtin_config_names", "builtin_config_summary",
+    "AugmentConfig", "Config", "DataConfig", "GridConfig", "ModelConfig", "CONFIG_DIR", "builtin_config_names", "builtin_config_summary",
     "config_from_dict", "config_to_dict", "dump_config", "load_config", "parse_angle", "read_yaml", "save_config",
 ]
 
@@ -141,14 +141,105 @@ class GridConfig:
 
 
 @dataclass(frozen=True)
+class ModelConfig:
+    """The detector: which MVFAN parts are on (Tables 4 and 5), sizes, anchors, losses, decoding.
+
+    Per-class lists (``anchor_sizes_m``, ``anchor_z_m``, ``matched_iou``, ``unmatched_iou``) follow
+    the order of ``data.classes``. See docs/design.md for what each switch does.
+
+    Attributes:
+        multi_view: MV: BEV and cylinder pillar views with ResNet feature extractors.
+        positional_map: the Positional Map with its auxiliary loss L_ax (needs ``multi_view``).
+        radar_assisted: FA: the Radar Feature Assisted point backbone and the radar maps.
+        max_points_per_pillar: cap on the points that shape a pillar's PFN feature.
+        pfn_channels: output width of the pillar feature nets.
+        view_channels: width of each view's ResNet and of its point features.
+        view_strides: strides of the view ResNet stages (one BasicBlock each).
+        knn_k: neighbours of the kNN centres (Positional Map and radar blocks).
+        pm_channels: width d of the positional encoding.
+        fa_blocks: radar assisted blocks (each doubles the width and halves the points).
+        fa_sample_ratio: share of points farthest point sampling keeps after each block.
+        backbone_layer_nums, backbone_layer_strides, backbone_filters, backbone_upsample_strides,
+        backbone_upsample_filters: the PointPillars 2D backbone.
+        anchor_sizes_m: per class ``(l, w, h)`` of the anchors.
+        anchor_z_m: per class z of the anchors' geometric centre (radar frame).
+        anchor_rotations: anchor yaws (radians).
+        matched_iou, unmatched_iou: per class BEV IoU above which an anchor is positive and
+            below which it is background.
+        weight_cls, weight_ax, weight_loc, weight_dir, weight_dir_cls: loss weights (Eq. loss_total).
+        score_threshold, nms_iou_threshold, nms_pre_max, max_detections: decoding.
+    """
+
+    multi_view: bool
+    positional_map: bool
+    radar_assisted: bool
+    anchor_sizes_m: Tuple[Tuple[float, float, float], ...]
+    anchor_z_m: Tuple[float, ...]
+    matched_iou: Tuple[float, ...]
+    unmatched_iou: Tuple[float, ...]
+    anchor_rotations: Tuple[float, ...] = (0.0, 1.5707963267948966)
+    max_points_per_pillar: int = 10
+    pfn_channels: int = 64
+    view_channels: int = 64
+    view_strides: Tuple[int, ...] = (1, 2, 4)
+    knn_k: int = 16
+    pm_channels: int = 64
+    fa_blocks: int = 3
+    fa_sample_ratio: float = 0.5
+    backbone_layer_nums: Tuple[int, ...] = (3, 5, 5)
+    backbone_layer_strides: Tuple[int, ...] = (2, 2, 2)
+    backbone_filters: Tuple[int, ...] = (64, 128, 256)
+    backbone_upsample_strides: Tuple[int, ...] = (1, 2, 4)
+    backbone_upsample_filters: Tuple[int, ...] = (128, 128, 128)
+    weight_cls: float = 1.0
+    weight_ax: float = 1.0
+    weight_loc: float = 2.0
+    weight_dir: float = 0.2
+    weight_dir_cls: float = 0.2
+    score_threshold: float = 0.1
+    nms_iou_threshold: float = 0.01
+    nms_pre_max: int = 1000
+    max_detections: int = 500
+
+    def __post_init__(self) -> None:
+        if self.positional_map and not self.multi_view:
+            raise FieldError("positional_map", "needs multi_view: the map combines the two views' point features")
+        for key in ("max_points_per_pillar", "pfn_channels", "view_channels", "knn_k", "pm_channels", "nms_pre_max", "max_detections"):
+            if getattr(self, key) < 1:
+                raise FieldError(key, f"must be >= 1, got {getattr(self, key)}")
+        if self.fa_blocks < 1:
+            raise FieldError("fa_blocks", f"must be >= 1, got {self.fa_blocks}")
+        if not 0.0 < self.fa_sample_ratio <= 1.0:
+            raise FieldError("fa_sample_ratio", f"must be in (0, 1], got {self.fa_sample_ratio}")
+        lengths = {len(getattr(self, k)) for k in ("backbone_layer_nums", "backbone_layer_strides", "backbone_filters",
+                                                    "backbone_upsample_strides", "backbone_upsample_filters")}
+        if len(lengths) != 1:
+            raise FieldError("backbone_layer_nums", "the five backbone_* lists must have the same length")
+        for i, size in enumerate(self.anchor_sizes_m):
+            if any(v <= 0 for v in size):
+                raise FieldError(f"anchor_sizes_m[{i}]", f"sizes must be positive, got {list(size)}")
+        for i, (hi, lo) in enumerate(zip(self.matched_iou, self.unmatched_iou)):
+            if not 0.0 <= lo <= hi <= 1.0:
+                raise FieldError(f"matched_iou[{i}]", f"needs 0 <= unmatched_iou <= matched_iou <= 1, got {lo} and {hi}")
+        if not 0.0 <= self.nms_iou_threshold <= 1.0:
+            raise FieldError("nms_iou_threshold", f"must be in [0, 1], got {self.nms_iou_threshold}")
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole resolved configuration: one section per stage, plus derived values."""
 
     data: DataConfig
     grid: GridConfig
     augment: AugmentConfig = field(default_factory=AugmentConfig)
+    model: Optional[ModelConfig] = None
 
     def __post_init__(self) -> None:
+        if self.model is not None:
+            n = len(self.data.classes)
+            for key in ("anchor_sizes_m", "anchor_z_m", "matched_iou", "unmatched_iou"):
+                if len(getattr(self.model, key)) != n:
+                    raise FieldError(f"model.{key}", f"needs one entry per class of data.classes {list(self.data.classes)}, got {len(getattr(self.model, key))}")
         # Build both grids now so that a range that is not a whole number of cells fails at load.
         for key, grid in (("grid.bev_cell_m", "bev_grid"), ("grid.cylinder_cell", "cylinder_grid")):
             try:
@@ -240,8 +331,11 @@ def load_config(path_or_name: PathLike, overrides: Sequence[str] = ()) -> Config
 
 
 def config_to_dict(cfg: Config) -> Dict[str, Any]:
-    """The config as plain data (dicts, lists, floats, ints, bools, strings), every field written."""
-    return to_plain(cfg)
+    """The config as plain data (dicts, lists, floats, ints, bools, strings), every field written.
+
+    An absent optional section (``model`` of a data-only config) is left out.
+    """
+    return {k: v for k, v in to_plain(cfg).items() if v is not None}
 
 
 def dump_config(cfg: Config) -> str:

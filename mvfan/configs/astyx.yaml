@@ -1,4 +1,4 @@
-# Astyx HiRes2019, radar only: the paper's grids (Table 1) and recipe (Sec. 4.3).
+# Astyx HiRes2019, radar only: data and grids (the paper's Table 1) for simulate / inspect; the models are astyx_mvfan, astyx_pointpillars.
 # Every field is written out; `mvfan` refuses unknown keys. See docs/config.md.
 
 data:

@@ -1,4 +1,4 @@
-# View-of-Delft (VoD), radar only: the paper's grids (Table 1) and recipe (Sec. 4.3).
+# View-of-Delft (VoD), radar only: data and grids (the paper's Table 1) for simulate / inspect; the models are vod_mvfan, vod_pointpillars, ...
 # Every field is written out; `mvfan` refuses unknown keys. See docs/config.md.
 
 data:

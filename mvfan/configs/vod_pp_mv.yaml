@@ -1,0 +1,90 @@
+# Ablation PP + MV (multi-view features with the Positional Map; no FA) on View-of-Delft, radar only.
+# Every field is written out; `mvfan` refuses unknown keys. See docs/config.md.
+
+data:
+  # Dataset format: vod or astyx.
+  dataset: vod
+  # Point columns as stored in radar/velodyne/*.bin (float32 x N x 7); x, y, z in metres, radar frame.
+  # rcs: radar cross-section (dBsm); v_r: relative radial velocity (m/s); v_r_comp: ego-motion
+  # compensated radial velocity (m/s); time: scan index (0 = current scan).
+  point_features: [x, y, z, rcs, v_r, v_r_comp, time]
+  # Radar-assisted features R of the paper: absolute Doppler, relative Doppler, reflectivity.
+  radar_features: [v_r_comp, v_r, rcs]
+  # Detected and evaluated classes, in the order of the head's outputs.
+  classes: [Car, Pedestrian, Cyclist]
+  # Point range = BEV range: x_min, y_min, z_min, x_max, y_max, z_max (m). Points outside are dropped.
+  point_range_m: [0.0, -25.6, -3.0, 51.2, 25.6, 2.0]
+  # Dataset root: the folder holding ImageSets/ and training/, or the VoD top folder
+  # (then num_scans picks radar, radar_3frames or radar_5frames). Empty: given on the command line.
+  root: ""
+  # Accumulated radar scans: 1, 3 or 5.
+  num_scans: 1
+  # Split names (files listing frame ids).
+  train_split: train
+  val_split: val
+  # Keep only points that project into the camera image (the VoD PointPillars recipe).
+  camera_view_filter: true
+  # Per-column (mean, std) normalisation from the VoD recipe; x, y, z and time stay unnormalised.
+  feature_norm:
+    rcs: [-13.0, 14.0]
+    v_r: [-3.0, 8.0]
+    v_r_comp: [-0.1, 6.0]
+
+grid:
+  # Cylinder range: rho_min, phi_min, z_min, rho_max, phi_max, z_max (m, rad, m);
+  # phi = atan2(y, x) + pi/2, so the forward half-plane is [0, pi].
+  cylinder_range: [0.0, 0.0, -3.0, 72.4, pi, 2.0]
+  # Cylinder cell: rho (m), phi (rad), z (m). One rho cell; 1280 x 100 (phi x z) pillars.
+  cylinder_cell: [72.4, pi/1280, 0.05]
+  # BEV cell: x, y, z (m) over data.point_range_m; 320 x 320 pillars.
+  bev_cell_m: [0.16, 0.16, 5.0]
+
+augment:
+  # Probability of a flip about the x axis (y -> -y, yaw -> -yaw).
+  flip_y_prob: 0.5
+  # Global scaling factor range of positions and boxes (velocities unchanged).
+  scale_range: [0.95, 1.05]
+  # Shuffle the order of each frame's points.
+  shuffle_points: true
+
+model:
+  # Ablation switches (paper Tables 4 and 5; docs/design.md). positional_map needs multi_view.
+  multi_view: true
+  positional_map: true
+  radar_assisted: false
+  # Anchors per class of data.classes: (l, w, h) in metres, and the z of the anchor centre:
+  # object bottoms sit near z = -0.7 m in the VoD radar frame; centre = bottom + h / 2.
+  anchor_sizes_m: [[3.9, 1.6, 1.56], [0.8, 0.6, 1.73], [1.76, 0.6, 1.73]]
+  anchor_z_m: [0.08, 0.165, 0.165]
+  anchor_rotations: [0.0, pi/2]
+  # Target assignment on BEV IoU: positive at or above matched_iou, background below unmatched_iou.
+  matched_iou: [0.6, 0.5, 0.5]
+  unmatched_iou: [0.45, 0.35, 0.35]
+  # Pillar feature nets and the per-view ResNets (one BasicBlock per stride).
+  max_points_per_pillar: 10
+  pfn_channels: 64
+  view_channels: 64
+  view_strides: [1, 2, 4]
+  # kNN centres (Positional Map and radar blocks) and the positional-encoding width d.
+  knn_k: 16
+  pm_channels: 64
+  # Radar Feature Assisted backbone: blocks (each doubles the width) and the FPS keep ratio.
+  fa_blocks: 3
+  fa_sample_ratio: 0.5
+  # PointPillars 2D backbone.
+  backbone_layer_nums: [3, 5, 5]
+  backbone_layer_strides: [2, 2, 2]
+  backbone_filters: [64, 128, 256]
+  backbone_upsample_strides: [1, 2, 4]
+  backbone_upsample_filters: [128, 128, 128]
+  # L_total = cls L_cls + ax L_ax + loc L_loc + dir L_dir + dir_cls (direction classifier).
+  weight_cls: 1.0
+  weight_ax: 1.0
+  weight_loc: 2.0
+  weight_dir: 0.2
+  weight_dir_cls: 0.2
+  # Decoding: score threshold, rotated NMS (BEV IoU, per class), boxes kept before / after NMS.
+  score_threshold: 0.1
+  nms_iou_threshold: 0.01
+  nms_pre_max: 1000
+  max_detections: 500

@@ -1,0 +1,218 @@
+"""MVFAN and its ablations (PointPillars, PP + MV, PP + FA, ...) wired from typed stages.
+
+One architecture in plain Python; the three switches of DESIGN.md sec. 6 pick the path:
+
+    points --crop/normalise--> BEV view: pillarize -> PFN -> (ResNet if MV) -> F_bev
+                               cylinder view (MV): pillarize -> PFN -> ResNet -> F_cyl
+    M_0 = PositionalMap(F_cyl, F_bev) (PM) | concat(F_cyl, F_bev) (MV) | BEV PFN at points (FA only)
+    X   = RadarFeatureBackbone(M_0, P, R) (FA) | M_0
+    canvas = scatter-max of X onto the BEV pillars (MV or FA) | the BEV PFN pseudo-image (PP)
+    BevBackbone(canvas, radar maps if FA) -> AnchorHead -> HeadOutput
+
+``forward`` returns a :class:`ModelOutput` in training and evaluation alike; :meth:`MVFAN.loss`
+and :meth:`MVFAN.decode` are separate calls. Nothing is stored on ``self`` between them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Dict, List, Mapping, Optional, Sequence, Tuple
+
+import torch
+from torch import Tensor, nn
+
+from mvfan.model.anchor_head import AnchorHead, HeadOutput
+from mvfan.model.anchors import AnchorGenerator
+from mvfan.model.assigner import assign_batch
+from mvfan.model.bev_backbone import BevBackbone
+from mvfan.model.losses import HeadLossConfig, anchor_head_loss, sigmoid_focal_loss
+from mvfan.model.multiview import ViewEncoder
+from mvfan.model.positional_map import PositionalMap
+from mvfan.model.postprocess import decode_detections
+from mvfan.model.radar_backbone import RadarFeatureBackbone
+from mvfan.ops.pillarize import pillar_to_points, scatter_to_canvas
+from mvfan.ops.scatter import scatter_max
+from mvfan.structures import Batch, Detections, GridSpec, PointBatch
+
+
+@dataclass(frozen=True)
+class ModelOutput:
+    """What :meth:`MVFAN.forward` returns.
+
+    Attributes:
+        head: the anchor head's outputs, (B, A, ...).
+        anchors: (A, 7) anchors of the head map, radar frame.
+        anchor_classes: (A,) int64 class of each anchor.
+        aux_logits: (N, 2) Positional Map logits (background, foreground) of the points the
+            model kept, or None without the Positional Map.
+        points_xyz: (N, 3) positions of the kept (in-range) points.
+        point_offsets: (B+1,) frame offsets of the kept points.
+    """
+
+    head: HeadOutput
+    anchors: Tensor
+    anchor_classes: Tensor
+    aux_logits: Optional[Tensor]
+    points_xyz: Tensor
+    point_offsets: Tensor
+
+
+@dataclass(frozen=True)
+class LossOutput:
+    """Scalar float32 losses; ``total`` is the weighted sum that is back-propagated."""
+
+    total: Tensor
+    cls: Tensor
+    loc: Tensor
+    dir: Tensor
+    dir_cls: Tensor
+    ax: Tensor
+
+    def as_dict(self) -> Dict[str, float]:
+        return {k: float(getattr(self, k).detach()) for k in ("total", "cls", "loc", "dir", "dir_cls", "ax")}
+
+
+class MVFAN(nn.Module):
+    """The detector. Build it with :func:`mvfan.model.build_model` from a config.
+
+    Args:
+        point_features: names of the point columns the model reads (first three x, y, z).
+        radar_features: the radar-assisted features R, a subset of ``point_features``.
+        classes: detection classes (head outputs in this order).
+        bev_grid, cylinder_grid: the two pillar grids; points outside the BEV grid are dropped.
+        feature_norm: column -> (mean, std) normalisation applied to the point features.
+        multi_view, positional_map, radar_assisted: the ablation switches.
+        anchor_sizes, anchor_z, anchor_rotations, matched_iou, unmatched_iou: per class.
+        head_loss: loss weights of the anchor head; ``weight_ax`` weighs L_ax.
+        decode: keyword arguments of :func:`mvfan.model.postprocess.decode_detections`.
+        The remaining arguments are the widths and depths of ModelConfig (config.py).
+    """
+
+    def __init__(
+        self, *, point_features: Sequence[str], radar_features: Sequence[str], classes: Sequence[str],
+        bev_grid: GridSpec, cylinder_grid: GridSpec, feature_norm: Mapping[str, Tuple[float, float]],
+        multi_view: bool, positional_map: bool, radar_assisted: bool,
+        anchor_sizes: Sequence[Sequence[float]], anchor_z: Sequence[float], anchor_rotations: Sequence[float],
+        matched_iou: Sequence[float], unmatched_iou: Sequence[float],
+        max_points_per_pillar: int = 10, pfn_channels: int = 64, view_channels: int = 64,
+        view_strides: Sequence[int] = (1, 2, 4), knn_k: int = 16, pm_channels: int = 64, fa_blocks: int = 3,
+        fa_sample_ratio: float = 0.5, backbone: Optional[dict] = None, head_loss: HeadLossConfig = HeadLossConfig(),
+        weight_ax: float = 1.0, decode: Optional[dict] = None,
+    ) -> None:
+        super().__init__()
+        if positional_map and not multi_view:
+            raise ValueError("positional_map needs multi_view")
+        self.point_features = tuple(point_features)
+        self.classes = tuple(classes)
+        self.bev_grid, self.cylinder_grid = bev_grid, cylinder_grid
+        self.multi_view, self.positional_map, self.radar_assisted = multi_view, positional_map, radar_assisted
+        self.radar_columns = [self.point_features.index(n) for n in radar_features]
+        mean = [feature_norm.get(n, (0.0, 1.0))[0] for n in self.point_features]
+        std = [feature_norm.get(n, (0.0, 1.0))[1] for n in self.point_features]
+        self.register_buffer("feature_mean", torch.tensor(mean), persistent=False)
+        self.register_buffer("feature_std", torch.tensor(std), persistent=False)
+        c = len(self.point_features)
+        view = dict(pfn_channels=pfn_channels, resnet_strides=tuple(view_strides),
+                    resnet_channels=(view_channels,) * len(view_strides), max_points_per_pillar=max_points_per_pillar)
+        self.bev_view = ViewEncoder(bev_grid, "bev", c, out_channels=view_channels if multi_view else pfn_channels,
+                                    use_resnet=multi_view, **view)
+        self.cyl_view = ViewEncoder(cylinder_grid, "cylinder", c, out_channels=view_channels, **view) if multi_view else None
+        d0 = 2 * view_channels if multi_view else pfn_channels
+        self.pos_map = PositionalMap(feature_channels=d0, d=pm_channels, k=knn_k) if positional_map else None
+        self.radar_backbone = (
+            RadarFeatureBackbone(d0, len(self.radar_columns), num_blocks=fa_blocks, k=knn_k, sample_ratio=fa_sample_ratio)
+            if radar_assisted else None
+        )
+        canvas_channels = d0 if (multi_view or radar_assisted) else pfn_channels
+        self.backbone = BevBackbone(in_channels=canvas_channels, extra_channels=len(self.radar_columns) if radar_assisted else 0,
+                                    **(backbone or {}))
+        self.anchor_generator = AnchorGenerator(grid=bev_grid, feature_stride=self.backbone.out_stride, sizes=anchor_sizes,
+                                                z_centres=anchor_z, rotations=tuple(anchor_rotations))
+        self.head = AnchorHead(in_channels=self.backbone.out_channels, num_classes=len(self.classes),
+                               num_anchors_per_location=self.anchor_generator.num_anchors_per_location)
+        self.matched_iou, self.unmatched_iou = tuple(matched_iou), tuple(unmatched_iou)
+        self.head_loss, self.weight_ax = head_loss, weight_ax
+        self.decode_kwargs = dict(decode or {})
+
+    # ------------------------------------------------------------------ forward
+
+    def _kept_points(self, points: PointBatch) -> PointBatch:
+        """The points inside the BEV grid (half-open), with the model's columns."""
+        if tuple(points.feature_names) != self.point_features:
+            missing = [n for n in self.point_features if n not in points.feature_names]
+            if missing:
+                raise ValueError(f"the model reads point columns {list(self.point_features)}; the batch lacks {missing}")
+            points = PointBatch(points.columns(self.point_features), points.offsets, self.point_features)
+        _, inside = self.bev_grid.cell_index(points.xyz)  # (N,)
+        return points if bool(inside.all()) else points.select(inside)
+
+    def forward(self, points: PointBatch) -> ModelOutput:
+        """Run the network on a packed point batch (inputs are not modified)."""
+        kept = self._kept_points(points)
+        xyz, offsets = kept.xyz, kept.offsets  # (N, 3), (B+1,)
+        features = (kept.points - self.feature_mean) / self.feature_std  # (N, C)
+        radar = features[:, self.radar_columns]  # (N, |R|)
+        bev = self.bev_view(xyz, features, offsets)
+        aux_logits = None
+        if self.multi_view:
+            cyl = self.cyl_view(xyz, features, offsets)
+            m0 = torch.cat([cyl.point_features, bev.point_features], dim=1)  # (N, 128)
+            if self.pos_map is not None:
+                pm = self.pos_map(xyz, m0, offsets)
+                m0, aux_logits = pm.features, pm.aux_logits  # (N, 128), (N, 2)
+        else:
+            m0 = pillar_to_points(bev.pillar_features, bev.pillars)  # (N, 64)
+        x = self.radar_backbone(m0, xyz, radar, offsets) if self.radar_backbone is not None else m0  # (N, d0)
+        if self.multi_view or self.radar_assisted:
+            pillar_x = scatter_max(x, bev.pillars.point_pillar, bev.pillars.num_pillars)  # (P, d0)
+            canvas = scatter_to_canvas(pillar_x, bev.pillars)  # (B, d0, nx, ny)
+        else:
+            canvas = bev.canvas  # (B, 64, nx, ny)
+        radar_map = None
+        if self.radar_assisted:
+            pillar_r = scatter_max(radar, bev.pillars.point_pillar, bev.pillars.num_pillars)  # (P, |R|)
+            radar_map = scatter_to_canvas(pillar_r, bev.pillars)  # (B, |R|, nx, ny)
+        feature = self.backbone(canvas, radar_map)  # (B, 384, nx/2, ny/2)
+        head = self.head(feature)
+        hw = tuple(feature.shape[-2:])
+        anchors = self.anchor_generator.anchors(hw, device=feature.device, dtype=torch.float32)  # (A, 7)
+        anchor_classes = self.anchor_generator.anchor_classes(hw, device=feature.device)  # (A,)
+        return ModelOutput(head, anchors, anchor_classes, aux_logits, xyz, offsets)
+
+    # ------------------------------------------------------------------ loss and decoding
+
+    def loss(self, output: ModelOutput, batch: Batch) -> LossOutput:
+        """L_total of Eq. loss_total for a batch whose boxes match the forward's points."""
+        targets = assign_batch(anchors=output.anchors, anchor_classes=output.anchor_classes, batch=batch,
+                               matched_thresholds=self.matched_iou, unmatched_thresholds=self.unmatched_iou)
+        head = anchor_head_loss(head_output=output.head, anchors=output.anchors, targets=targets, config=self.head_loss)
+        ax = self.aux_loss(output, batch) if output.aux_logits is not None else head.total.new_zeros(())
+        total = head.total + self.weight_ax * ax
+        return LossOutput(total=total, cls=head.cls, loc=head.loc, dir=head.dir, dir_cls=head.dir_cls, ax=ax)
+
+    def aux_loss(self, output: ModelOutput, batch: Batch) -> Tensor:
+        """L_ax: focal loss of the Positional Map's foreground logits, mean over points."""
+        target = foreground_mask(output.points_xyz, output.point_offsets, batch)  # (N,)
+        logits = output.aux_logits.float()  # (N, 2)
+        if logits.shape[0] == 0:
+            return logits.sum() * 0.0
+        onehot = torch.stack([~target, target], dim=1).to(logits.dtype)  # (N, 2) background, foreground
+        return sigmoid_focal_loss(logits, onehot).sum(dim=1).mean()
+
+    @torch.no_grad()
+    def decode(self, output: ModelOutput, frame_ids: Sequence[str]) -> List[Detections]:
+        """Detections per frame (radar frame) from a forward's output."""
+        return decode_detections(output.head, output.anchors, frame_ids, self.classes, **self.decode_kwargs)
+
+
+def foreground_mask(xyz: Tensor, offsets: Tensor, batch: Batch) -> Tensor:
+    """(N,) True for points inside a ground-truth box of a detection class of their frame."""
+    out = torch.zeros(xyz.shape[0], dtype=torch.bool, device=xyz.device)
+    for b in range(batch.batch_size):
+        lo, hi = int(offsets[b]), int(offsets[b + 1])
+        boxes, labels = batch.boxes_of(b), batch.labels_of(b)
+        keep = labels >= 0
+        if hi > lo and bool(keep.any()):
+            inside = boxes[keep].to(xyz.device).points_in_boxes(xyz[lo:hi].float())  # (n, M)
+            out[lo:hi] = inside.any(dim=1)
+    return out
