@@ -125,3 +125,20 @@ def test_astyx_openpcdet_compat_height_filter():
     assert astyx_flags(gt, dt, "Car", "easy", True)[0].tolist() == [0, 1]
     assert astyx_flags(gt, dt, "Car", "moderate", True)[0].tolist() == [0, 0]
     assert astyx_flags(gt, dt, "Car", "easy", True)[1].tolist() == [1]
+
+
+def test_devkit_offsets_turn_detections_by_0_01_rad_and_shift_image_boxes():
+    from mvfan.eval.vod import devkit_shifted
+    gt = EvalBoxes.from_kitti([obj("Car", 1.0, 12.0, ry=0.3)])
+    # A detection turned by -0.01 rad becomes identical to the ground truth once the devkit adds 0.01.
+    dt = EvalBoxes.from_kitti([obj("Car", 1.0, 12.0, ry=0.29, score=0.9)])
+    shifted = compute_overlaps([devkit_shifted(dt)], [gt])[0]
+    plain = compute_overlaps([dt], [gt])[0]
+    assert shifted["3d"][0, 0] == pytest.approx(1.0, abs=1e-12) and shifted["bev"][0, 0] == pytest.approx(1.0, abs=1e-12)
+    assert plain["3d"][0, 0] < 0.999
+    assert np.allclose(devkit_shifted(dt).bbox, dt.bbox + 0.01)
+    # The height rule still reads the unshifted box.
+    assert vod_flags(gt, dt, "Car", "entire_area")[1].tolist() == [0]
+    res_on = evaluate_vod({"f": gt}, {"f": dt}).metrics
+    res_off = evaluate_vod({"f": gt}, {"f": dt}, devkit_offsets=False).metrics
+    assert res_on["entire_area"]["Car"]["3d"]["r11"] == res_off["entire_area"]["Car"]["3d"]["r11"] == pytest.approx(100 / 11)

@@ -7,6 +7,7 @@ the entire annotated area and the driving corridor.
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Dict, Mapping, Sequence, Tuple
 
 import numpy as np
@@ -27,6 +28,12 @@ CORRIDOR_X_M = 4.0
 CORRIDOR_Z_M = 25.0
 # kitti-object-eval-python's neighbour classes, kept as in the devkit: they are ignored, not FPs.
 NEIGHBOUR_CLASSES = {"car": "van", "pedestrian": "person_sitting"}
+# The devkit's calculate_iou_partly adds these to every detection before computing overlaps
+# (its first argument, named gt_annotations, receives the detections): rotation_y + 0.01 rad for
+# BEV and 3D, and + 0.01 px to all four image-box coordinates for 2D. The filters use the
+# unshifted values. Published VoD numbers include this, so mvfan reproduces it.
+DEVKIT_RY_OFFSET_RAD = 0.01
+DEVKIT_BBOX_OFFSET_PX = 0.01
 
 
 def outside_corridor(location: np.ndarray) -> np.ndarray:
@@ -57,17 +64,27 @@ def _dontcare(gt: EvalBoxes, dt: EvalBoxes) -> np.ndarray:
     return box2d_iou(torch.from_numpy(dt.bbox), torch.from_numpy(gt.bbox[dc]), criterion=0).numpy()
 
 
-def evaluate_vod(gt: Mapping[str, EvalBoxes], dt: Mapping[str, EvalBoxes], classes: Sequence[str] = VOD_EVAL_CLASSES) -> ProtocolResult:
+def devkit_shifted(dt: EvalBoxes) -> EvalBoxes:
+    """The detections as the devkit's overlap code sees them (see DEVKIT_RY_OFFSET_RAD)."""
+    bev = dt.bev.copy()
+    bev[:, 4] -= DEVKIT_RY_OFFSET_RAD  # the BEV angle is -ry
+    return replace(dt, bev=bev, bbox=dt.bbox + DEVKIT_BBOX_OFFSET_PX)
+
+
+def evaluate_vod(gt: Mapping[str, EvalBoxes], dt: Mapping[str, EvalBoxes], classes: Sequence[str] = VOD_EVAL_CLASSES,
+                 devkit_offsets: bool = True) -> ProtocolResult:
     """Evaluate detections (camera frame) against ground truth with the VoD protocol.
 
     The frame set is the detection frames, as in the devkit; each must have ground truth.
+    ``devkit_offsets=False`` drops the devkit's +0.01 rad / +0.01 px detection offsets
+    (pure geometry; not comparable with published numbers).
     """
     missing = [f for f in dt if f not in gt]
     if missing:
         raise MvfanError(f"{len(missing)} detection frames have no ground truth, e.g. {missing[:5]}")
     frame_ids = sorted(dt)
     gts, dts = [gt[f] for f in frame_ids], [dt[f] for f in frame_ids]
-    overlaps = compute_overlaps(dts, gts)
+    overlaps = compute_overlaps([devkit_shifted(d) for d in dts] if devkit_offsets else dts, gts)
     dontcare = [_dontcare(g, d) for g, d in zip(gts, dts)]
     metrics: Dict[str, dict] = {}
     counts: Dict[str, Dict[str, int]] = {}
