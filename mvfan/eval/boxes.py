@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from mvfan.data.kitti_format import KittiObject
-from mvfan.ops.iou import bev_intersection_pairwise, box2d_iou
+from mvfan.ops.iou import box2d_iou, box3d_iou_pairwise
 
 METRICS = ("2d", "bev", "3d")
 
@@ -116,22 +116,11 @@ def compute_overlaps(dt: Sequence[EvalBoxes], gt: Sequence[EvalBoxes], metrics: 
     BEV and the 3D IoU; pairs whose circumscribed circles do not meet are 0 without clipping.
     """
     di, gi, bounds = _pair_index(dt, gt)
-    cat = lambda field, sets: np.concatenate([getattr(x, field) for x in sets]) if sets else np.zeros((0,))  # noqa: E731
     values: Dict[str, np.ndarray] = {}
     if len(di) and ("bev" in metrics or "3d" in metrics):
-        bev_d, bev_g = cat("bev", dt)[di], cat("bev", gt)[gi]
-        reach = 0.5 * (np.hypot(bev_d[:, 2], bev_d[:, 3]) + np.hypot(bev_g[:, 2], bev_g[:, 3]))
-        near = np.hypot(bev_d[:, 0] - bev_g[:, 0], bev_d[:, 1] - bev_g[:, 1]) <= reach + 1e-9
-        inter = np.zeros(len(di))
-        if near.any():
-            inter[near] = bev_intersection_pairwise(torch.from_numpy(bev_d[near]), torch.from_numpy(bev_g[near])).numpy()
-        area_d, area_g = bev_d[:, 2] * bev_d[:, 3], bev_g[:, 2] * bev_g[:, 3]
-        values["bev"] = _ratio(inter, area_d + area_g - inter)
-        vert_d, vert_g = cat("vertical", dt)[di], cat("vertical", gt)[gi]
-        overlap_h = np.clip(np.minimum(vert_d[:, 1], vert_g[:, 1]) - np.maximum(vert_d[:, 0], vert_g[:, 0]), 0, None)
-        inter3d = inter * overlap_h
-        vol_d, vol_g = area_d * (vert_d[:, 1] - vert_d[:, 0]), area_g * (vert_g[:, 1] - vert_g[:, 0])
-        values["3d"] = _ratio(inter3d, vol_d + vol_g - inter3d)
+        pick = lambda field, sets, idx: torch.from_numpy(np.concatenate([getattr(x, field) for x in sets])[idx])  # noqa: E731
+        bev, iou3d = box3d_iou_pairwise(pick("bev", dt, di), pick("vertical", dt, di), pick("bev", gt, gi), pick("vertical", gt, gi))
+        values["bev"], values["3d"] = bev.numpy(), iou3d.numpy()
     out = []
     for f in range(len(dt)):
         shape = (len(dt[f]), len(gt[f]))
@@ -144,11 +133,4 @@ def compute_overlaps(dt: Sequence[EvalBoxes], gt: Sequence[EvalBoxes], metrics: 
             else:
                 frame[metric] = np.zeros(shape)
         out.append(frame)
-    return out
-
-
-def _ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
-    out = np.zeros_like(num)
-    ok = den > 0
-    out[ok] = num[ok] / den[ok]
     return out

@@ -33,21 +33,27 @@ def _check_frames(pred_ids, split_ids, pred_dir: PathLike, split: str) -> tuple:
     return ()
 
 
+def _vod_ground_truth(ds: VodDataset, frame_ids) -> Dict[str, EvalBoxes]:
+    return {f: EvalBoxes.from_kitti(ds.load_labels(f)) for f in frame_ids}
+
+
+def _astyx_ground_truth(ds: AstyxDataset, frame_ids, calibs: Optional[dict] = None) -> Dict[str, EvalBoxes]:
+    out = {}
+    for f in frame_ids:
+        objects = ds.load_objects(f)
+        out[f] = astyx_eval_boxes([o.classname for o in objects], astyx_objects_to_boxes(objects),
+                                  occlusion=[o.occlusion for o in objects], calib=None if calibs is None else calibs[f])
+    return out
+
+
 def load_ground_truth(dataset: str, data_root: PathLike, split: str, frame_ids=None, with_calib: bool = False) -> Dict[str, EvalBoxes]:
     """Ground truth of a split (or of some of its frames) in the evaluator's form."""
     if dataset == "vod":
         ds = VodDataset(data_root, split)
-        ids = ds.frame_ids if frame_ids is None else frame_ids
-        return {f: EvalBoxes.from_kitti(ds.load_labels(f)) for f in ids}
+        return _vod_ground_truth(ds, ds.frame_ids if frame_ids is None else frame_ids)
     ds = AstyxDataset(data_root, split)
     ids = ds.frame_ids if frame_ids is None else frame_ids
-    out = {}
-    for f in ids:
-        objects = ds.load_objects(f)
-        calib = ds.load_calib(f) if with_calib else None
-        out[f] = astyx_eval_boxes([o.classname for o in objects], astyx_objects_to_boxes(objects),
-                                  occlusion=[o.occlusion for o in objects], calib=calib)
-    return out
+    return _astyx_ground_truth(ds, ids, {f: ds.load_calib(f) for f in ids} if with_calib else None)
 
 
 def evaluate_prediction_dir(dataset: str, data_root: PathLike, pred_dir: PathLike, split: str = "val",
@@ -66,23 +72,24 @@ def evaluate_prediction_dir(dataset: str, data_root: PathLike, pred_dir: PathLik
     if dataset == "vod":
         if openpcdet_compat:
             raise MvfanError("--openpcdet-compat applies to the Astyx protocol only")
-        split_ids = VodDataset(data_root, split).frame_ids
+        vod = VodDataset(data_root, split)
         predictions = read_kitti_dir(pred_dir, require_score=True)
-        for note in _check_frames(list(predictions), split_ids, pred_dir, split):
+        for note in _check_frames(list(predictions), vod.frame_ids, pred_dir, split):
             warn(note)
-        gt = load_ground_truth("vod", data_root, split, frame_ids=list(predictions))
+        gt = _vod_ground_truth(vod, list(predictions))
         dt = {f: EvalBoxes.from_kitti(objs) for f, objs in predictions.items()}
         return evaluate_vod(gt, dt)
     if dataset != "astyx":
         raise MvfanError(f"unknown dataset {dataset!r}; expected vod or astyx")
-    ds = AstyxDataset(data_root, split)
+    astyx = AstyxDataset(data_root, split)
     predictions = read_astyx_dir(pred_dir, require_score=True)
-    for note in _check_frames(list(predictions), ds.frame_ids, pred_dir, split):
+    for note in _check_frames(list(predictions), astyx.frame_ids, pred_dir, split):
         warn(note)
-    gt = load_ground_truth("astyx", data_root, split, frame_ids=list(predictions), with_calib=openpcdet_compat)
-    dt = {}
-    for f, objs in predictions.items():
-        calib: Optional[object] = ds.load_calib(f) if openpcdet_compat else None
-        dt[f] = astyx_eval_boxes([o.classname for o in objs], astyx_objects_to_boxes(objs),
-                                 scores=[o.score for o in objs], calib=calib)
+    calibs = {f: astyx.load_calib(f) for f in predictions} if openpcdet_compat else None
+    gt = _astyx_ground_truth(astyx, list(predictions), calibs)
+    dt = {
+        f: astyx_eval_boxes([o.classname for o in objs], astyx_objects_to_boxes(objs), scores=[o.score for o in objs],
+                            calib=None if calibs is None else calibs[f])
+        for f, objs in predictions.items()
+    }
     return evaluate_astyx(gt, dt, openpcdet_compat=openpcdet_compat)

@@ -26,7 +26,9 @@ __all__ = [
     "bev_intersection",
     "bev_iou",
     "box3d_iou",
+    "box3d_iou_pairwise",
     "boxes3d_iou",
+    "boxes3d_iou_pairwise",
     "box2d_iou",
 ]
 
@@ -96,10 +98,8 @@ def _polygon_area(poly: Tensor, count: Tensor) -> Tensor:
     return torch.where(count >= 3, area.clamp(min=0.0), torch.zeros_like(area))
 
 
-def bev_intersection_pairwise(boxes_a: Tensor, boxes_b: Tensor) -> Tensor:
-    """(P,) intersection areas of row-aligned rectangle pairs (P, 5) and (P, 5)."""
-    dtype = _compute_dtype(boxes_a)
-    a, b = boxes_a.to(dtype), boxes_b.to(dtype)
+def _clip_intersection(a: Tensor, b: Tensor) -> Tensor:
+    """(P,) intersection areas of row-aligned rectangle pairs, by clipping (no prefilter)."""
     if a.shape[0] == 0:
         return a.new_zeros(0)
     poly = bev_corners(a)  # (P, 4, 2)
@@ -108,6 +108,24 @@ def bev_intersection_pairwise(boxes_a: Tensor, boxes_b: Tensor) -> Tensor:
     for i in range(4):
         poly, count = _clip(poly, count, clip[:, i], clip[:, (i + 1) % 4], width=5 + i)
     return _polygon_area(poly, count)
+
+
+def _circumradius(boxes: Tensor) -> Tensor:
+    return 0.5 * torch.hypot(boxes[..., 2], boxes[..., 3])
+
+
+def bev_intersection_pairwise(boxes_a: Tensor, boxes_b: Tensor) -> Tensor:
+    """(P,) intersection areas of row-aligned rectangle pairs (P, 5) and (P, 5).
+
+    Pairs whose circumscribed circles do not meet are 0 without clipping.
+    """
+    dtype = _compute_dtype(boxes_a)
+    a, b = boxes_a.to(dtype).reshape(-1, 5), boxes_b.to(dtype).reshape(-1, 5)
+    out = a.new_zeros(a.shape[0])
+    near = torch.hypot(a[:, 0] - b[:, 0], a[:, 1] - b[:, 1]) <= _circumradius(a) + _circumradius(b) + 1e-9  # (P,)
+    if bool(near.any()):
+        out[near] = _clip_intersection(a[near], b[near])
+    return out
 
 
 def bev_intersection(boxes_a: Tensor, boxes_b: Tensor) -> Tensor:
@@ -120,12 +138,10 @@ def bev_intersection(boxes_a: Tensor, boxes_b: Tensor) -> Tensor:
     out = a.new_zeros((a.shape[0], b.shape[0]))
     if out.numel() == 0:
         return out
-    radius_a = 0.5 * torch.hypot(a[:, 2], a[:, 3])  # (N,)
-    radius_b = 0.5 * torch.hypot(b[:, 2], b[:, 3])  # (M,)
     dist = torch.cdist(a[:, :2], b[:, :2])  # (N, M)
-    ia, ib = torch.nonzero(dist <= radius_a[:, None] + radius_b[None, :] + 1e-9, as_tuple=True)
+    ia, ib = torch.nonzero(dist <= _circumradius(a)[:, None] + _circumradius(b)[None, :] + 1e-9, as_tuple=True)
     if ia.numel():
-        out[ia, ib] = bev_intersection_pairwise(a[ia], b[ib])
+        out[ia, ib] = _clip_intersection(a[ia], b[ib])
     return out
 
 
@@ -133,12 +149,27 @@ def _ratio(inter: Tensor, union: Tensor) -> Tensor:
     return torch.where(union > 0, inter / union.clamp(min=torch.finfo(union.dtype).tiny), torch.zeros_like(inter))
 
 
+def _bev_iou_from_intersection(inter: Tensor, bev_a: Tensor, bev_b: Tensor) -> Tensor:
+    """BEV IoU from intersections; ``bev_a`` and ``bev_b`` broadcast against ``inter``."""
+    area_a = (bev_a[..., 2] * bev_a[..., 3]).to(inter.dtype)
+    area_b = (bev_b[..., 2] * bev_b[..., 3]).to(inter.dtype)
+    return _ratio(inter, area_a + area_b - inter)
+
+
+def _iou3d_from_intersection(inter: Tensor, bev_a: Tensor, vertical_a: Tensor, bev_b: Tensor, vertical_b: Tensor) -> Tensor:
+    """3D IoU from BEV intersections; the box arguments broadcast against ``inter``."""
+    dtype = inter.dtype
+    va, vb = vertical_a.to(dtype), vertical_b.to(dtype)
+    overlap_h = (torch.minimum(va[..., 1], vb[..., 1]) - torch.maximum(va[..., 0], vb[..., 0])).clamp(min=0)
+    inter3d = inter * overlap_h
+    vol_a = (bev_a[..., 2] * bev_a[..., 3]).to(dtype) * (va[..., 1] - va[..., 0])
+    vol_b = (bev_b[..., 2] * bev_b[..., 3]).to(dtype) * (vb[..., 1] - vb[..., 0])
+    return _ratio(inter3d, vol_a + vol_b - inter3d)
+
+
 def bev_iou(boxes_a: Tensor, boxes_b: Tensor) -> Tensor:
     """(N, M) IoU of rotated rectangles (N, 5) and (M, 5) ``(u, v, l, w, angle)``."""
-    inter = bev_intersection(boxes_a, boxes_b)
-    area_a = (boxes_a[:, 2] * boxes_a[:, 3]).to(inter.dtype)
-    area_b = (boxes_b[:, 2] * boxes_b[:, 3]).to(inter.dtype)
-    return _ratio(inter, area_a[:, None] + area_b[None, :] - inter)
+    return _bev_iou_from_intersection(bev_intersection(boxes_a, boxes_b), boxes_a[:, None], boxes_b[None, :])
 
 
 def box3d_iou(bev_a: Tensor, vertical_a: Tensor, bev_b: Tensor, vertical_b: Tensor, bev_inter: Tensor = None) -> Tensor:
@@ -150,20 +181,32 @@ def box3d_iou(bev_a: Tensor, vertical_a: Tensor, bev_b: Tensor, vertical_b: Tens
         bev_inter: optional precomputed (N, M) :func:`bev_intersection` of the rectangles.
     """
     inter = bev_intersection(bev_a, bev_b) if bev_inter is None else bev_inter
-    dtype = inter.dtype
-    va, vb = vertical_a.to(dtype), vertical_b.to(dtype)
-    overlap_h = (torch.minimum(va[:, None, 1], vb[None, :, 1]) - torch.maximum(va[:, None, 0], vb[None, :, 0])).clamp(min=0)
-    inter3d = inter * overlap_h  # (N, M)
-    vol_a = (bev_a[:, 2] * bev_a[:, 3]).to(dtype) * (va[:, 1] - va[:, 0])
-    vol_b = (bev_b[:, 2] * bev_b[:, 3]).to(dtype) * (vb[:, 1] - vb[:, 0])
-    return _ratio(inter3d, vol_a[:, None] + vol_b[None, :] - inter3d)
+    return _iou3d_from_intersection(inter, bev_a[:, None], vertical_a[:, None], bev_b[None, :], vertical_b[None, :])
+
+
+def box3d_iou_pairwise(bev_a: Tensor, vertical_a: Tensor, bev_b: Tensor, vertical_b: Tensor) -> Tuple[Tensor, Tensor]:
+    """``(bev_iou, iou_3d)``, each (P,), of row-aligned box pairs given as in :func:`box3d_iou`.
+
+    The BEV intersection is computed once and serves both.
+    """
+    inter = bev_intersection_pairwise(bev_a, bev_b)  # (P,)
+    return _bev_iou_from_intersection(inter, bev_a, bev_b), _iou3d_from_intersection(inter, bev_a, vertical_a, bev_b, vertical_b)
+
+
+def _radar_parts(boxes: Tensor) -> Tuple[Tensor, Tensor]:
+    """BEV rectangles (N, 5) and vertical extents (N, 2) of radar-frame boxes (N, 7), z the centre."""
+    vertical = torch.stack([boxes[:, 2] - boxes[:, 5] / 2, boxes[:, 2] + boxes[:, 5] / 2], dim=1)
+    return boxes[:, [0, 1, 3, 4, 6]], vertical
 
 
 def boxes3d_iou(boxes_a: Tensor, boxes_b: Tensor) -> Tensor:
     """(N, M) 3D IoU of radar-frame boxes (N, 7), (M, 7) ``(x, y, z, l, w, h, yaw)``, z the centre."""
-    vert_a = torch.stack([boxes_a[:, 2] - boxes_a[:, 5] / 2, boxes_a[:, 2] + boxes_a[:, 5] / 2], dim=1)
-    vert_b = torch.stack([boxes_b[:, 2] - boxes_b[:, 5] / 2, boxes_b[:, 2] + boxes_b[:, 5] / 2], dim=1)
-    return box3d_iou(boxes_a[:, [0, 1, 3, 4, 6]], vert_a, boxes_b[:, [0, 1, 3, 4, 6]], vert_b)
+    return box3d_iou(*_radar_parts(boxes_a), *_radar_parts(boxes_b))
+
+
+def boxes3d_iou_pairwise(boxes_a: Tensor, boxes_b: Tensor) -> Tensor:
+    """(P,) 3D IoU of row-aligned radar-frame box pairs (P, 7) and (P, 7)."""
+    return box3d_iou_pairwise(*_radar_parts(boxes_a), *_radar_parts(boxes_b))[1]
 
 
 def box2d_iou(boxes_a: Tensor, boxes_b: Tensor, criterion: int = -1) -> Tensor:

@@ -62,14 +62,15 @@ class SimulationSummary:
 
 
 @functools.lru_cache(maxsize=None)
-def _point_range(fmt: str) -> Tuple[float, ...]:
+def detection_range_m(fmt: str) -> Tuple[float, ...]:
+    """``data.point_range_m`` of the dataset's built-in config (read once)."""
     return load_config(fmt).data.point_range_m
 
 
 def in_detection_view(fmt: str, xyz: np.ndarray) -> np.ndarray:
     """(N,) points inside the detection range of the dataset's built-in config (half-open, as the
     range crop) and, for VoD, inside the camera image."""
-    mask = points_in_range(torch.from_numpy(np.asarray(xyz, dtype=np.float64)), _point_range(fmt)).numpy()
+    mask = points_in_range(torch.from_numpy(np.asarray(xyz, dtype=np.float64)), detection_range_m(fmt)).numpy()
     return mask & camera_view_mask(xyz, VOD_REFERENCE_CALIB) if fmt == "vod" else mask
 
 
@@ -100,7 +101,7 @@ class _Stats:
         summary.mean_points_per_frame = float(np.mean(self.points)) if self.points else 0.0
         summary.points_per_frame_p5_p95 = tuple(float(v) for v in np.percentile(self.points or [0], [5, 95]))
         summary.mean_points_in_range = self.in_range / n
-        r = _point_range(self.fmt)
+        r = detection_range_m(self.fmt)
         summary.points_in_range_definition = f"x {r[0]:g}..{r[3]:g}, y {r[1]:g}..{r[4]:g}, z {r[2]:g}..{r[5]:g} m" + (
             " and in the camera image" if self.fmt == "vod" else "")
         summary.moving_share = self.moving / total

@@ -20,15 +20,14 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from mvfan.config import load_config
 from mvfan.data.astyx import ASTYX_DETECTION_CLASSES, AstyxDataset, astyx_objects_to_boxes
 from mvfan.data.dataset import labels_for
 from mvfan.data.kitti_format import VodCalibration
 from mvfan.data.vod import VOD_DETECTION_CLASSES, VodDataset, vod_objects_to_radar
 from mvfan.errors import MvfanError, PathLike
 from mvfan.eval.detection_files import write_astyx_detection_file, write_vod_detection_file
-from mvfan.ops.iou import boxes3d_iou
-from mvfan.sim.dataset import in_detection_view
+from mvfan.ops.iou import boxes3d_iou_pairwise
+from mvfan.sim.dataset import detection_range_m, in_detection_view
 from mvfan.sim.profiles import ASTYX_SENSOR, VOD_SENSOR
 from mvfan.sim.scenes import ASTYX_ACTORS, VOD_ACTORS
 from mvfan.structures import Boxes3D, Detections
@@ -178,7 +177,7 @@ def _perturb(fmt: str, truth: _FrameTruth, classes: Tuple[str, ...], noise: _Noi
     boxes[:, 0:3] += rng.normal(0.0, noise.center_sigma_m, (len(keep), 3))
     boxes[:, 3:6] *= np.exp(rng.normal(0.0, noise.size_sigma, (len(keep), 3)))
     boxes[:, 6] += rng.normal(0.0, noise.yaw_sigma_rad, len(keep))
-    iou = torch.diagonal(boxes3d_iou(torch.from_numpy(boxes), torch.from_numpy(gt))).numpy() if len(keep) else np.zeros(0)
+    iou = boxes3d_iou_pairwise(torch.from_numpy(boxes), torch.from_numpy(gt)).numpy()  # (K,)
     tp_scores = _sigmoid(TP_LOGIT_AT_HALF + TP_LOGIT_SLOPE * (iou - 0.5) + SCORE_NOISE * rng.standard_normal(len(keep)))
     fp_boxes, fp_labels = _false_positives(fmt, classes, noise.false_positives_per_frame, ground, rng)
     fp_scores = _sigmoid(FP_LOGIT_MEAN + FP_LOGIT_STD * rng.standard_normal(len(fp_boxes)))
@@ -202,7 +201,7 @@ def _false_positives(fmt: str, classes: Tuple[str, ...], rate: float, ground: np
     labels = rng.integers(0, len(classes), n)
     mean = np.array([table[classes[c]][1][0] for c in labels], dtype=np.float64)  # (F, 3) l, w, h
     size = mean * np.exp(rng.normal(0.0, FP_SIZE_SIGMA, (n, 3)))
-    x0, y0, _, x1, y1, _ = load_config(fmt).data.point_range_m
+    x0, y0, _, x1, y1, _ = detection_range_m(fmt)
     xy = rng.uniform([x0, y0], [x1, y1], (n, _CANDIDATES_PER_FP, 2))  # (F, C, 2)
     z = ground[0] + ground[1] * xy[..., 0] + ground[2] * xy[..., 1] + size[:, None, 2] / 2  # (F, C)
     centres = np.concatenate([xy, z[..., None]], axis=-1)  # (F, C, 3)
