@@ -216,8 +216,8 @@ def _write(path: Path, text: str) -> None:
         raise MvfanError(f"cannot write detection file {err.filename or path}: {err.strerror or err}") from None
 
 
-def _write_all(out_dir: PathLike, detections: Iterable[Detections], suffix: str,
-               write_one: Callable[[Path, Detections], None]) -> List[Path]:
+def make_detection_folder(out_dir: PathLike) -> Path:
+    """Create a detection folder (and its parents); an existing folder is kept as it is."""
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise MvfanError(f"detection folder {out}: exists and is not a folder")
@@ -225,6 +225,12 @@ def _write_all(out_dir: PathLike, detections: Iterable[Detections], suffix: str,
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise MvfanError(f"cannot create detection folder {out}: {err.strerror or err}") from None
+    return out
+
+
+def _write_all(out_dir: PathLike, detections: Iterable[Detections], suffix: str,
+               write_one: Callable[[Path, Detections], None]) -> List[Path]:
+    out = make_detection_folder(out_dir)
     paths: List[Path] = []
     seen = set()
     for det in detections:

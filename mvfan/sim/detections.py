@@ -25,7 +25,7 @@ from mvfan.data.dataset import labels_for
 from mvfan.data.kitti_format import VodCalibration
 from mvfan.data.vod import VOD_DETECTION_CLASSES, VodDataset, vod_objects_to_radar
 from mvfan.errors import MvfanError, PathLike
-from mvfan.eval.detection_files import write_astyx_detection_file, write_vod_detection_file
+from mvfan.eval.detection_files import make_detection_folder, write_astyx_detection_file, write_vod_detection_file
 from mvfan.ops.iou import boxes3d_iou_pairwise
 from mvfan.sim.dataset import detection_range_m, in_detection_view
 from mvfan.sim.profiles import ASTYX_SENSOR, VOD_SENSOR
@@ -140,15 +140,9 @@ def _load_split(fmt: str, root: PathLike, split: str) -> Tuple[Tuple[str, ...], 
 
 
 def _prepare(out: Path, overwrite: bool) -> Path:
-    if out.exists() and not out.is_dir():
-        raise MvfanError(f"detection folder {out}: exists and is not a folder")
     if out.is_dir() and any(out.iterdir()) and not overwrite:
         raise MvfanError(f"detection folder {out}: exists and is not empty (pass overwrite=True to write into it)")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise MvfanError(f"cannot create detection folder {out}: {err.strerror or err}") from None
-    return out
+    return make_detection_folder(out)
 
 
 def _ground_plane(fmt: str, truths: Sequence[_FrameTruth]) -> np.ndarray:
