@@ -24,6 +24,10 @@ from mvfan.ops.pillarize import Pillars, pillar_to_points, pillarize, scatter_to
 from mvfan.structures import GridSpec
 
 _BN_EPS = 1e-3
+# torch 2.13's CPU (oneDNN) backward of a strided 1x1 convolution on a channels_last input with
+# fewer than 16 channels corrupts memory (a segfault or "double free" a few steps later; 2, 4, 8 and
+# 12 channels reproduce it, 16 and up do not). Narrow CPU ResNets therefore keep the default layout.
+_MIN_CHANNELS_LAST_CPU = 16
 _BN_MOMENTUM = 0.01
 
 
@@ -94,6 +98,7 @@ class MultiScaleResNet(nn.Module):
             raise ValueError(f"need one stride per ResNet stage, got strides {strides} and channels {stage_channels}")
         previous, width = 1, in_channels
         self.strides = strides
+        self.stage_widths = (in_channels,) + stage_channels
         self.stages = nn.ModuleList()
         self.ups = nn.ModuleList()
         self.up_norms = nn.ModuleList()
@@ -107,7 +112,9 @@ class MultiScaleResNet(nn.Module):
 
     def stage_maps(self, canvas: Tensor) -> List[Tensor]:
         """(B, C_in, H, W) -> the stage outputs, stage s of shape (B, C_s, ceil(H / s), ceil(W / s))."""
-        x = canvas.contiguous(memory_format=torch.channels_last)  # faster convs on CPU and GPU
+        x = canvas
+        if canvas.device.type != "cpu" or min(self.stage_widths) >= _MIN_CHANNELS_LAST_CPU:
+            x = canvas.contiguous(memory_format=torch.channels_last)  # faster convs on CPU and GPU
         maps = []
         for stage in self.stages:
             x = stage(x)  # (B, C_s, ceil(H / s), ceil(W / s))
