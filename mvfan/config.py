@@ -23,7 +23,7 @@ from mvfan.errors import ConfigError, PathLike
 from mvfan.structures import GridSpec
 
 __all__ = [
-    "AugmentConfig", "Config", "DataConfig", "GridConfig", "ModelConfig", "CONFIG_DIR", "builtin_config_names", "builtin_config_summary",
+    "AugmentConfig", "Config", "DataConfig", "GridConfig", "ModelConfig", "TrainConfig", "CONFIG_DIR", "builtin_config_names", "builtin_config_summary",
     "config_from_dict", "config_to_dict", "dump_config", "load_config", "parse_angle", "read_yaml", "save_config",
 ]
 
@@ -226,6 +226,80 @@ class ModelConfig:
 
 
 @dataclass(frozen=True)
+class TrainConfig:
+    """The training recipe (DESIGN.md sec. 7) and how a run is driven.
+
+    Attributes:
+        epochs: passes over the training split.
+        max_steps: stop after this many optimizer steps (0: no cap); the one-cycle schedule spans
+            ``min(epochs * steps_per_epoch, max_steps)`` steps, so a short run still anneals.
+        batch_size: frames per optimizer step, over all processes together.
+        micro_batch_size: frames per forward / backward pass of one process; gradients of the
+            micro-batches are averaged (gradient accumulation). 0: the whole per-process batch.
+        lr: peak learning rate of the one-cycle schedule (AdamW).
+        weight_decay: AdamW's decoupled weight decay.
+        grad_clip_norm: clip the global gradient norm to this (0: no clipping).
+        pct_start, div_factor, final_div_factor: the one-cycle shape: warm-up share, initial
+            ``lr / div_factor``, final ``lr / div_factor / final_div_factor``.
+        momentum_range: ``(base, max)`` of AdamW's beta1, cycled against the learning rate.
+        precision: ``fp32``; ``bf16`` (autocast, on CPU and CUDA); ``fp16`` (CUDA AMP with a
+            gradient scaler).
+        num_workers: DataLoader worker processes per training process.
+        seed: seeds the weights, the frame order and the augmentations.
+        eval_every_epochs: validate every this many epochs (0: only at the end); the run
+            always validates after its last step.
+        checkpoint_every_steps: also write the resumable checkpoint every this many steps
+            (0: at epoch ends only).
+        log_every_steps: write a training record (losses, lr) every this many steps.
+        precise_bn_batches: before each validation, recompute the BatchNorm statistics over
+            this many training micro-batches (0: keep the running statistics).
+        best_metric: validation figure that picks the best checkpoint, a path into the
+            evaluation JSON (``entire_area.mAP.3d.r11``); empty: the dataset's headline.
+    """
+
+    epochs: int = 80
+    max_steps: int = 0
+    batch_size: int = 8
+    micro_batch_size: int = 0
+    lr: float = 0.003
+    weight_decay: float = 0.01
+    grad_clip_norm: float = 10.0
+    pct_start: float = 0.4
+    div_factor: float = 10.0
+    final_div_factor: float = 1e4
+    momentum_range: Tuple[float, float] = (0.85, 0.95)
+    precision: Literal["fp32", "bf16", "fp16"] = "fp32"
+    num_workers: int = 2
+    seed: int = 0
+    eval_every_epochs: int = 5
+    checkpoint_every_steps: int = 200
+    log_every_steps: int = 10
+    precise_bn_batches: int = 16
+    best_metric: str = ""
+
+    def __post_init__(self) -> None:
+        for key in ("epochs", "batch_size", "log_every_steps"):
+            if getattr(self, key) < 1:
+                raise FieldError(key, f"must be >= 1, got {getattr(self, key)}")
+        for key in ("max_steps", "micro_batch_size", "num_workers", "eval_every_epochs", "checkpoint_every_steps",
+                    "precise_bn_batches", "grad_clip_norm", "weight_decay"):
+            if getattr(self, key) < 0:
+                raise FieldError(key, f"must be >= 0, got {getattr(self, key)}")
+        if self.micro_batch_size > self.batch_size:
+            raise FieldError("micro_batch_size", f"must not exceed batch_size {self.batch_size}, got {self.micro_batch_size}")
+        if not self.lr > 0:
+            raise FieldError("lr", f"must be positive, got {self.lr}")
+        if not 0.0 < self.pct_start < 1.0:
+            raise FieldError("pct_start", f"must be in (0, 1), got {self.pct_start}")
+        for key in ("div_factor", "final_div_factor"):
+            if not getattr(self, key) >= 1.0:
+                raise FieldError(key, f"must be >= 1, got {getattr(self, key)}")
+        lo, hi = self.momentum_range
+        if not 0.0 <= lo <= hi < 1.0:
+            raise FieldError("momentum_range", f"needs 0 <= base <= max < 1, got {list(self.momentum_range)}")
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole resolved configuration: one section per stage, plus derived values."""
 
@@ -233,6 +307,7 @@ class Config:
     grid: GridConfig
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     model: Optional[ModelConfig] = None
+    train: TrainConfig = field(default_factory=TrainConfig)
 
     def __post_init__(self) -> None:
         if self.model is not None:

@@ -177,7 +177,7 @@ def test_config_to_dict_is_plain() -> None:
             check(item)
 
     check(plain)
-    assert list(plain) == ["data", "grid", "augment"]
+    assert list(plain) == ["data", "grid", "augment", "train"]
     assert plain["grid"]["cylinder_cell"][1] == pytest.approx(math.pi / 1280)
 
 
@@ -199,7 +199,7 @@ def test_unknown_key_lists_valid_keys(tmp_path: Path) -> None:
 def test_unknown_top_level_key(tmp_path: Path) -> None:
     raw = vod_raw()
     raw["trian"] = {}
-    with pytest.raises(ConfigError, match="unknown key 'trian'; valid keys at the top level: data, grid, augment"):
+    with pytest.raises(ConfigError, match=r"unknown key 'trian' \(did you mean 'train'\?\); valid keys at the top level: data, grid, augment, model, train"):
         load_config(write(tmp_path, raw))
 
 

@@ -25,7 +25,7 @@ def test_each_ablation_row_has_a_vod_config(variant, switches):
 def test_model_configs_share_their_dataset_section(name):
     cfg = config_to_dict(load_config(name))
     base = config_to_dict(load_config(name.split("_")[0]))
-    for section in ("data", "grid", "augment"):
+    for section in ("data", "grid", "augment", "train"):
         assert cfg[section] == base[section], (name, section)
     assert len(cfg["model"]["anchor_sizes_m"]) == len(cfg["data"]["classes"])
     assert config_from_dict(config_to_dict(load_config(name))) == load_config(name)
