@@ -17,10 +17,10 @@ $(VENV)/.installed: pyproject.toml
 
 venv: $(VENV)/.installed
 
-# Until training lands, the demo simulates a small VoD-format dataset and inspects it.
+# Simulate a small VoD-format dataset, train MVFAN on the CPU, evaluate it with the VoD protocol,
+# print the table and write figures and a report to runs/demo/ (about 7 minutes on 2 cores).
 demo: $(VENV)/.installed
-	$(VENV)/bin/mvfan simulate --format vod --out runs/demo/vod_sim --frames 200 --scans 1 --seed 0 --overwrite
-	$(VENV)/bin/mvfan inspect --dataset vod --root runs/demo/vod_sim --split train
+	$(VENV)/bin/mvfan demo --out runs/demo
 
 test: $(VENV)/.installed
 	$(PY) -m pytest -q

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from typing import Optional, Sequence
 
@@ -23,7 +24,11 @@ subcommands:
   inspect    summarise a dataset split, or show one frame's points and boxes
   configs    list the built-in configs
   config     print a resolved config (built-in name or YAML file, with --set overrides)
-  evaluate   score a folder of detection files with the official VoD or Astyx protocol
+  train      train a model config (the paper's recipe; resumable; multi-GPU with torchrun)
+  evaluate   score a checkpoint or a folder of detection files with the official VoD or Astyx protocol
+  predict    write a split's detection files with a checkpoint (for the official devkits)
+  visualize  draw bird's-eye-view PNGs of ground truth and a checkpoint's detections
+  demo       simulate a small VoD dataset, train MVFAN, evaluate and draw it, in minutes on a CPU
   perturb    write a detection folder from a split's ground truth with noise, misses and false positives
 
 Run `mvfan SUBCOMMAND --help` for the options of each.
@@ -128,20 +133,23 @@ def _run_config(args: argparse.Namespace) -> int:
 
 
 def _add_evaluate(sub: argparse._SubParsersAction) -> None:
+    from mvfan.cli_run import add_evaluate_checkpoint_options
+
     p = sub.add_parser(
         "evaluate",
-        help="score detection files with the official VoD or Astyx protocol",
-        description="Score a folder of detection files (one per frame, docs/detection_files.md) against a split's "
-        "ground truth with the official protocol (docs/evaluation.md): VoD prints 3D AP, BEV AP and AOS per class "
-        "and their mean for the entire annotated area and the driving corridor; Astyx prints Car 3D and BEV AP for "
-        "easy, moderate and hard. AP|R11 first, AP|R40 in brackets, percentages.",
+        help="score a checkpoint or detection files with the official VoD or Astyx protocol",
+        description="Score a folder of detection files (one per frame, docs/detection_files.md), or a checkpoint run on the "
+        "split, against the split's ground truth with the official protocol (docs/evaluation.md): VoD prints 3D AP, BEV "
+        "AP and AOS per class and their mean for the entire annotated area and the driving corridor; Astyx prints Car 3D "
+        "and BEV AP for easy, moderate and hard. AP|R11 first, AP|R40 in brackets, percentages.",
     )
-    p.add_argument("--dataset", choices=("vod", "astyx"), required=True)
-    p.add_argument("--data-root", required=True, help="dataset root holding the split list and the ground truth")
+    p.add_argument("--dataset", choices=("vod", "astyx"), help="with --pred-dir: the protocol (required); with --checkpoint: taken from it")
+    p.add_argument("--data-root", help="dataset root holding the split list and the ground truth (with --checkpoint: default its data.root)")
     p.add_argument("--split", default="val", help="split whose ground truth is used (default val)")
-    p.add_argument("--pred-dir", required=True, help="folder of detection files: VoD <id>.txt (KITTI, camera frame), Astyx <id>.json")
+    p.add_argument("--pred-dir", help="folder of detection files: VoD <id>.txt (KITTI, camera frame), Astyx <id>.json")
     p.add_argument("--json", dest="json_file", metavar="FILE", help="also write the full results as JSON (layout in docs/evaluation.md)")
     p.add_argument("--openpcdet-compat", action="store_true", help="Astyx: add the RPFA-Net pipeline's 2D height filter")
+    add_evaluate_checkpoint_options(p)
     p.set_defaults(run=_run_evaluate)
 
 
@@ -149,8 +157,18 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     from mvfan.eval.report import format_result
     from mvfan.eval.run import evaluate_prediction_dir
 
-    result = evaluate_prediction_dir(args.dataset, args.data_root, args.pred_dir, split=args.split,
-                                     openpcdet_compat=args.openpcdet_compat)
+    if bool(args.pred_dir) == bool(args.checkpoint):
+        raise MvfanError("give exactly one of --pred-dir DIR (detection files) and --checkpoint CKPT")
+    if args.checkpoint:
+        from mvfan.cli_run import evaluate_checkpoint
+
+        result = evaluate_checkpoint(args)
+    else:
+        for flag, value in (("--dataset", args.dataset), ("--data-root", args.data_root)):
+            if not value:
+                raise MvfanError(f"--pred-dir needs {flag}")
+        result = evaluate_prediction_dir(args.dataset, args.data_root, args.pred_dir, split=args.split,
+                                         openpcdet_compat=args.openpcdet_compat)
     print(format_result(result))
     if args.json_file:
         result.write_json(args.json_file)
@@ -197,12 +215,40 @@ def build_parser() -> argparse.ArgumentParser:
     _add_simulate(sub)
     _add_inspect(sub)
     _add_configs(sub)
+    from mvfan.cli_run import register
+
+    register(sub)
     _add_evaluate(sub)
     _add_perturb(sub)
     return parser
 
 
+# Commands that train: their CPU results are made bitwise reproducible (see _reproducible_process).
+_TRAINING_COMMANDS = ("train", "demo")
+
+
+def _reproducible_process(argv: Sequence[str]) -> None:
+    """Restart this process once with ``MKL_CBWR=AUTO,STRICT`` and ``MKL_DYNAMIC=FALSE`` unless MKL_CBWR is set.
+
+    Intel MKL picks matrix-product kernels by memory alignment, and its thread count by machine
+    load, unless told otherwise; two CPU runs of one training then drift apart in the last bits (and
+    a resumed run would not end with the uninterrupted run's parameters). MKL reads these settings
+    from the environment when the process starts; setting them later has no effect, hence the
+    restart. Set MKL_CBWR yourself (e.g. ``AUTO``) to opt out.
+    """
+    if "MKL_CBWR" in os.environ:
+        return
+    os.environ["MKL_CBWR"] = "AUTO,STRICT"
+    os.environ.setdefault("MKL_DYNAMIC", "FALSE")
+    try:
+        os.execv(sys.executable, [sys.executable, "-m", "mvfan", *argv])
+    except OSError:
+        pass  # no restart possible: train anyway, reproducible only to the last bits
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    if argv is None and sys.argv[1:2] and sys.argv[1] in _TRAINING_COMMANDS:
+        _reproducible_process(sys.argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "run", None) is None:

@@ -526,6 +526,11 @@ class Detections:
     def class_names(self) -> Tuple[str, ...]:
         return tuple(self.classes[i] for i in self.labels.tolist())
 
+    def to(self, *args, **kwargs) -> "Detections":
+        boxes = self.boxes.to(*args, **kwargs)
+        device = boxes.tensor.device
+        return Detections(self.frame_id, boxes, self.scores.to(device), self.labels.to(device), self.classes)
+
     @classmethod
     def empty(cls, frame_id: str, classes: Iterable[str]) -> "Detections":
         return cls(frame_id, Boxes3D.empty(), torch.zeros(0), torch.zeros(0, dtype=torch.int64), tuple(classes))

@@ -37,7 +37,7 @@ from mvfan.sim.files import write_atomic
 from mvfan.structures import Detections
 
 __all__ = [
-    "ScoredAstyxObject", "astyx_detection_json", "read_astyx_dir", "read_kitti_dir", "vod_detection_objects",
+    "ScoredAstyxObject", "astyx_detection_json", "astyx_detection_records", "vod_detection_records", "read_astyx_dir", "read_kitti_dir", "vod_detection_objects",
     "write_astyx_detection_file", "write_astyx_detections", "write_vod_detection_file", "write_vod_detections",
     "yaw_to_quaternion",
 ]
@@ -81,6 +81,16 @@ def vod_detection_objects(detections: Detections, calib: VodCalibration) -> List
         )
         for i in range(len(detections))
     ]
+
+
+def vod_detection_records(detections: Detections, calib: VodCalibration) -> List[KittiObject]:
+    """The objects a reader gets back from this frame's KITTI file: the values as written (rounded).
+
+    Evaluating these in memory gives exactly the figures of evaluating the written files.
+    """
+    where = Path(f"<detections {detections.frame_id}.txt>")
+    return [parse_label_line(obj.format(), where, i + 1, allow_unknown_occlusion=True)
+            for i, obj in enumerate(vod_detection_objects(detections, calib))]
 
 
 def write_vod_detection_file(path: PathLike, detections: Detections, calib: VodCalibration) -> None:
@@ -159,6 +169,12 @@ def astyx_detection_json(detections: Detections) -> str:
         return '{"objects": []}\n'
     # One object a line: readable, and still one JSON document.
     return '{"objects": [\n' + ",\n".join(json.dumps(o, sort_keys=True) for o in objects) + "\n]}\n"
+
+
+def astyx_detection_records(detections: Detections) -> List[ScoredAstyxObject]:
+    """The objects a reader gets back from this frame's Astyx JSON file (as written)."""
+    where = Path(f"<detections {detections.frame_id}.json>")
+    return [_scored_object(obj, where, i, True) for i, obj in enumerate(json.loads(astyx_detection_json(detections))["objects"])]
 
 
 def write_astyx_detection_file(path: PathLike, detections: Detections) -> None:

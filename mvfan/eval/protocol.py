@@ -45,3 +45,22 @@ class ProtocolResult:
             Path(path).write_text(json.dumps(self.metrics, indent=2) + "\n", encoding="utf-8")
         except OSError as exc:
             raise MvfanError(f"cannot write {path}: {exc.strerror or exc}") from exc
+
+
+# The figure each dataset's papers lead with: VoD 3D mAP over the entire annotated area, Astyx Car
+# 3D AP at the moderate level (both AP|R11). Training keeps the checkpoint that maximises it.
+HEADLINE_METRIC = {"vod": "entire_area.mAP.3d.r11", "astyx": "moderate.Car.3d.r11"}
+
+
+def metric_at(metrics: Dict, path: str) -> float:
+    """The value at a dotted path of an evaluation JSON (``"entire_area.mAP.3d.r11"``)."""
+    node = metrics
+    for depth, key in enumerate(path.split(".")):
+        if not isinstance(node, dict) or key not in node:
+            options = ", ".join(map(str, node)) if isinstance(node, dict) else "none (a number)"
+            raise MvfanError(f"metric {path!r}: no key {key!r} after {'.'.join(path.split('.')[:depth]) or 'the top'}; "
+                             f"keys there: {options}")
+        node = node[key]
+    if not isinstance(node, (int, float)):
+        raise MvfanError(f"metric {path!r} is not a number (it has keys {', '.join(map(str, node))})")
+    return float(node)

@@ -3,18 +3,19 @@
 from __future__ import annotations
 
 import sys
-from typing import Dict, Optional
+from typing import Dict, Optional, Sequence
 
 from mvfan.data.astyx import AstyxDataset, astyx_objects_to_boxes
 from mvfan.data.vod import VodDataset
 from mvfan.errors import MvfanError, PathLike
 from mvfan.eval.astyx import astyx_eval_boxes, evaluate_astyx
 from mvfan.eval.boxes import EvalBoxes
-from mvfan.eval.detection_files import read_astyx_dir, read_kitti_dir
+from mvfan.eval.detection_files import astyx_detection_records, read_astyx_dir, read_kitti_dir, vod_detection_records
 from mvfan.eval.protocol import ProtocolResult
 from mvfan.eval.vod import evaluate_vod
+from mvfan.structures import Detections
 
-__all__ = ["evaluate_prediction_dir", "load_ground_truth"]
+__all__ = ["astyx_ground_truth", "evaluate_detections", "evaluate_prediction_dir", "load_ground_truth", "vod_ground_truth"]
 
 
 def _check_frames(pred_ids, split_ids, pred_dir: PathLike, split: str) -> tuple:
@@ -33,11 +34,11 @@ def _check_frames(pred_ids, split_ids, pred_dir: PathLike, split: str) -> tuple:
     return ()
 
 
-def _vod_ground_truth(ds: VodDataset, frame_ids) -> Dict[str, EvalBoxes]:
+def vod_ground_truth(ds: VodDataset, frame_ids) -> Dict[str, EvalBoxes]:
     return {f: EvalBoxes.from_kitti(ds.load_labels(f)) for f in frame_ids}
 
 
-def _astyx_ground_truth(ds: AstyxDataset, frame_ids, calibs: Optional[dict] = None) -> Dict[str, EvalBoxes]:
+def astyx_ground_truth(ds: AstyxDataset, frame_ids, calibs: Optional[dict] = None) -> Dict[str, EvalBoxes]:
     out = {}
     for f in frame_ids:
         objects = ds.load_objects(f)
@@ -50,10 +51,10 @@ def load_ground_truth(dataset: str, data_root: PathLike, split: str, frame_ids=N
     """Ground truth of a split (or of some of its frames) in the evaluator's form."""
     if dataset == "vod":
         ds = VodDataset(data_root, split)
-        return _vod_ground_truth(ds, ds.frame_ids if frame_ids is None else frame_ids)
+        return vod_ground_truth(ds, ds.frame_ids if frame_ids is None else frame_ids)
     ds = AstyxDataset(data_root, split)
     ids = ds.frame_ids if frame_ids is None else frame_ids
-    return _astyx_ground_truth(ds, ids, {f: ds.load_calib(f) for f in ids} if with_calib else None)
+    return astyx_ground_truth(ds, ids, {f: ds.load_calib(f) for f in ids} if with_calib else None)
 
 
 def evaluate_prediction_dir(dataset: str, data_root: PathLike, pred_dir: PathLike, split: str = "val",
@@ -76,7 +77,7 @@ def evaluate_prediction_dir(dataset: str, data_root: PathLike, pred_dir: PathLik
         predictions = read_kitti_dir(pred_dir, require_score=True)
         for note in _check_frames(list(predictions), vod.frame_ids, pred_dir, split):
             warn(note)
-        gt = _vod_ground_truth(vod, list(predictions))
+        gt = vod_ground_truth(vod, list(predictions))
         dt = {f: EvalBoxes.from_kitti(objs) for f, objs in predictions.items()}
         return evaluate_vod(gt, dt)
     if dataset != "astyx":
@@ -86,10 +87,36 @@ def evaluate_prediction_dir(dataset: str, data_root: PathLike, pred_dir: PathLik
     for note in _check_frames(list(predictions), astyx.frame_ids, pred_dir, split):
         warn(note)
     calibs = {f: astyx.load_calib(f) for f in predictions} if openpcdet_compat else None
-    gt = _astyx_ground_truth(astyx, list(predictions), calibs)
+    gt = astyx_ground_truth(astyx, list(predictions), calibs)
     dt = {
         f: astyx_eval_boxes([o.classname for o in objs], astyx_objects_to_boxes(objs), scores=[o.score for o in objs],
                             calib=None if calibs is None else calibs[f])
         for f, objs in predictions.items()
     }
     return evaluate_astyx(gt, dt, openpcdet_compat=openpcdet_compat)
+
+
+def evaluate_detections(ds, detections: Sequence[Detections], openpcdet_compat: bool = False) -> ProtocolResult:
+    """Score in-memory detections of frames of ``ds`` (a VodDataset or AstyxDataset) with its protocol.
+
+    The detections go through exactly the records their files would hold
+    (:func:`mvfan.eval.detection_files.vod_detection_records` / ``astyx_detection_records``), so the
+    figures equal those of writing the files and running :func:`evaluate_prediction_dir` on them.
+    """
+    by_frame = {d.frame_id: d for d in detections}
+    unknown = [f for f in by_frame if f not in set(ds.frame_ids)]
+    if unknown:
+        raise MvfanError(f"detections name {len(unknown)} frames that are not in the split, e.g. {', '.join(unknown[:3])}")
+    ids = list(by_frame)
+    if isinstance(ds, VodDataset):
+        if openpcdet_compat:
+            raise MvfanError("--openpcdet-compat applies to the Astyx protocol only")
+        dt = {f: EvalBoxes.from_kitti(vod_detection_records(by_frame[f], ds.load_calib(f))) for f in ids}
+        return evaluate_vod(vod_ground_truth(ds, ids), dt)
+    calibs = {f: ds.load_calib(f) for f in ids} if openpcdet_compat else None
+    dt = {}
+    for f in ids:
+        objs = astyx_detection_records(by_frame[f])
+        dt[f] = astyx_eval_boxes([o.classname for o in objs], astyx_objects_to_boxes(objs), scores=[o.score for o in objs],
+                                 calib=None if calibs is None else calibs[f])
+    return evaluate_astyx(astyx_ground_truth(ds, ids, calibs), dt, openpcdet_compat=openpcdet_compat)

@@ -1,0 +1,252 @@
+"""The engine's subcommands: train, predict, evaluate --checkpoint, visualize and demo (see cli.py)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import List
+
+from mvfan.errors import MvfanError
+
+TRAIN_HELP = """\
+Train a model config on VoD, Astyx or simulated data with the paper's recipe (AdamW, one-cycle
+schedule, peak lr 0.003, batch 8, 80 epochs, gradient clip 10; the config's train section). Writes
+RUN_DIR/config.yaml, checkpoints/last.pt (resumable) and best.pt, metrics.jsonl, tensorboard/ and
+eval/. Under `torchrun --nproc_per_node N -m mvfan train ...` it trains data-parallel.
+"""
+
+
+def _common_inference(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoint", help="checkpoint file (RUN_DIR/checkpoints/best.pt or last.pt); the model is rebuilt from it alone")
+    p.add_argument("--data-root", help="dataset root (default: data.root of the checkpoint's config)")
+    p.add_argument("--split", default="val", help="split to run on (default val)")
+    p.add_argument("--batch-size", type=int, default=8, help="frames per forward pass (default 8)")
+    p.add_argument("--device", help="cpu, cuda, cuda:N or mps (default: CUDA when available, else CPU)")
+    p.add_argument("--precision", choices=("fp32", "bf16", "fp16"), help="default: the checkpoint's train.precision")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def add_train(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train a model (one command; resumable; multi-GPU with torchrun)", description=TRAIN_HELP,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", help="built-in config name (`mvfan configs`) or YAML file; not with --resume")
+    p.add_argument("--out", help="run folder to create (RUN_DIR)")
+    p.add_argument("--resume", metavar="RUN_DIR", help="continue the run saved in RUN_DIR where it stopped (its config and schedule)")
+    p.add_argument("--data-root", help="dataset root (overrides data.root)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config field, e.g. --set train.precision=bf16 (repeatable)")
+    p.add_argument("--epochs", type=int, help="same as --set train.epochs=N")
+    p.add_argument("--max-steps", type=int, help="same as --set train.max_steps=N: a short run; the schedule spans it")
+    p.add_argument("--device", help="cpu, cuda, cuda:N or mps (default: CUDA when available, else CPU)")
+    p.add_argument("--num-workers", type=int, help="DataLoader workers (overrides train.num_workers)")
+    p.add_argument("--no-val", action="store_true", help="do not validate (no best.pt); for splits without ground truth")
+    p.add_argument("--overwrite", action="store_true", help="start afresh in an --out folder that holds a run")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(run=run_train)
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from mvfan.config import load_config
+    from mvfan.engine.trainer import RunOptions, train
+    from mvfan.eval.report import format_result
+
+    if args.num_workers is not None and args.num_workers < 0:
+        raise MvfanError(f"--num-workers: must be >= 0, got {args.num_workers}")
+    options = RunOptions(data_root=args.data_root, device=args.device, num_workers=args.num_workers,
+                         validate=not args.no_val, progress=not args.no_progress)
+    if args.resume:
+        clash = [name for name, given in (("--config", args.config), ("--out", args.out), ("--set", args.overrides),
+                                          ("--epochs", args.epochs), ("--max-steps", args.max_steps)) if given]
+        if clash:
+            raise MvfanError(f"--resume continues a run with its own config and schedule; {', '.join(clash)} cannot be combined with it")
+        summary = train(None, Path(args.resume), options, resume=True)
+    else:
+        if not args.config or not args.out:
+            raise MvfanError("give --config CFG and --out RUN_DIR (or --resume RUN_DIR)")
+        overrides = list(args.overrides)
+        if args.epochs is not None:
+            overrides.append(f"train.epochs={args.epochs}")
+        if args.max_steps is not None:
+            overrides.append(f"train.max_steps={args.max_steps}")
+        cfg = load_config(args.config, overrides)
+        summary = train(cfg, Path(args.out), options, overwrite=args.overwrite)
+    if not summary.is_main:
+        return 0
+    if summary.final is not None:
+        print(format_result(summary.final))
+    best = f"; best {summary.best['metric']} = {summary.best['value']:.2f} at step {summary.best['step']}" if summary.best else ""
+    print(f"{summary.run_dir}: {summary.steps} of {summary.total_steps} steps in {summary.wall_s:.0f} s{best}")
+    return 130 if summary.interrupted else 0
+
+
+def _load(args: argparse.Namespace):
+    """(model, cfg, dataset, device, precision) for an inference command."""
+    from mvfan.data.build import build_dataset
+    from mvfan.engine.checkpoint import load_model
+    from mvfan.engine.distributed import select_device
+    from mvfan.engine.precision import check_precision
+
+    if args.batch_size < 1:
+        raise MvfanError(f"--batch-size: must be >= 1, got {args.batch_size}")
+    device = select_device(args.device)
+    model, cfg, _ = load_model(args.checkpoint, device)
+    precision = args.precision or cfg.train.precision
+    check_precision(precision, device)
+    dataset = build_dataset(cfg, args.split, train=False, root=args.data_root or cfg.data.root)
+    return model, cfg, dataset, device, precision
+
+
+def add_predict(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("predict", help="write detection files of a split with a checkpoint",
+                       description="Run a checkpoint on a split and write one detection file per frame, empty ones included: "
+                       "VoD KITTI result files in the camera frame (what the official VoD devkit reads), Astyx JSON "
+                       "(docs/detection_files.md). `mvfan evaluate --pred-dir` scores them.")
+    _common_inference(p)
+    p.add_argument("--out", required=True, help="folder for the detection files")
+    p.add_argument("--score-threshold", type=float, help="keep detections scoring at least this (default: the config's model.score_threshold)")
+    p.add_argument("--overwrite", action="store_true", help="replace detection files already in --out")
+    p.set_defaults(run=run_predict)
+
+
+def _clear_detection_folder(out: Path, overwrite: bool) -> None:
+    existing = sorted(p for p in out.glob("*") if p.suffix in (".txt", ".json")) if out.is_dir() else []
+    if existing and not overwrite:
+        raise MvfanError(f"--out {out}: holds {len(existing)} detection files already (e.g. {existing[0].name}); "
+                         "they would join the evaluated frame set: use an empty folder or --overwrite")
+    for path in existing:
+        path.unlink()
+
+
+def run_predict(args: argparse.Namespace) -> int:
+    from mvfan.engine.inference import predict_dataset, write_detection_files
+
+    if not args.checkpoint:
+        raise MvfanError("give --checkpoint CKPT")
+    model, cfg, dataset, device, precision = _load(args)
+    if args.score_threshold is not None:
+        if not 0.0 <= args.score_threshold <= 1.0:
+            raise MvfanError(f"--score-threshold: must be in [0, 1], got {args.score_threshold}")
+        model.decode_kwargs["score_threshold"] = args.score_threshold
+    out = Path(args.out)
+    _clear_detection_folder(out, args.overwrite)
+    dets = predict_dataset(model, dataset, batch_size=args.batch_size, device=device, precision=precision,
+                           progress=not args.no_progress)
+    paths = write_detection_files(dataset, dets, out)
+    total = sum(len(d) for d in dets)
+    print(f"{out}: {len(paths)} detection files ({total} detections, {sum(1 for d in dets if len(d) == 0)} frames without any) "
+          f"for split {args.split!r}")
+    return 0
+
+
+def add_evaluate_checkpoint_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoint", help="score a checkpoint instead: run it on the split and evaluate in memory (no --pred-dir)")
+    p.add_argument("--batch-size", type=int, default=8, help="with --checkpoint: frames per forward pass (default 8)")
+    p.add_argument("--device", help="with --checkpoint: cpu, cuda, cuda:N or mps")
+    p.add_argument("--precision", choices=("fp32", "bf16", "fp16"), help="with --checkpoint: default the checkpoint's train.precision")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def evaluate_checkpoint(args: argparse.Namespace):
+    """The ProtocolResult of a checkpoint on a split (what `mvfan evaluate --checkpoint` prints)."""
+    from mvfan.engine.inference import predict_dataset
+    from mvfan.eval.run import evaluate_detections
+
+    model, cfg, dataset, device, precision = _load(args)
+    if args.dataset and args.dataset != cfg.data.dataset:
+        raise MvfanError(f"--dataset {args.dataset}: the checkpoint's model is a {cfg.data.dataset} model")
+    dets = predict_dataset(model, dataset, batch_size=args.batch_size, device=device, precision=precision,
+                           progress=not args.no_progress)
+    return evaluate_detections(dataset, dets, openpcdet_compat=args.openpcdet_compat)
+
+
+def add_visualize(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("visualize", help="bird's-eye-view PNGs of a split with a checkpoint's detections",
+                       description="Draw bird's-eye-view figures like the paper's qualitative ones: points coloured by "
+                       "compensated Doppler (Astyx: radial velocity), ground truth per class in green / blue / yellow "
+                       "(Car / Pedestrian / Cyclist), predictions in red. Headless; writes OUT/<frame_id>.png.")
+    _common_inference(p)
+    p.add_argument("--out", required=True, help="folder for the PNG files")
+    p.add_argument("--frame", dest="frames", action="append", default=[], metavar="ID", help="frame to draw (repeatable)")
+    p.add_argument("--num-frames", type=int, default=8, help="without --frame: draw the N frames with the most objects (default 8)")
+    p.add_argument("--score-threshold", type=float, default=0.3, help="predictions below are not drawn (default 0.3)")
+    p.set_defaults(run=run_visualize)
+
+
+def pick_frames(dataset, wanted: List[str], count: int) -> List[int]:
+    """Indices of the named frames, or of the ``count`` frames with the most labelled objects."""
+    index = {f: i for i, f in enumerate(dataset.frame_ids)}
+    if wanted:
+        unknown = [f for f in wanted if f not in index]
+        if unknown:
+            raise MvfanError(f"--frame {unknown[0]}: not in this split ({len(dataset)} frames, e.g. {', '.join(dataset.frame_ids[:3])})")
+        return [index[f] for f in wanted]
+    if count < 1:
+        raise MvfanError(f"--num-frames: must be >= 1, got {count}")
+    counts = [(-int((dataset[i].labels >= 0).sum()), i) for i in range(len(dataset))]
+    return [i for _, i in sorted(counts)[:count]]
+
+
+def render_figures(model, cfg, dataset, indices: List[int], out: Path, *, device, precision: str,
+                   score_threshold: float) -> List[Path]:
+    """One BEV PNG per frame with the model's detections."""
+    from mvfan.data.collate import collate
+    from mvfan.engine.inference import predict_batch
+    from mvfan.viz import render_frame
+
+    model.eval()
+    paths = []
+    for i in indices:
+        frame = dataset[i]
+        det = predict_batch(model, collate([frame]), device, precision)[0]
+        paths.append(render_frame(out / f"{frame.frame_id}.png", frame, det, point_range_m=cfg.data.point_range_m,
+                                  score_threshold=score_threshold,
+                                  title=f"{cfg.data.dataset} frame {frame.frame_id}: ground truth and predictions (score >= {score_threshold:g})"))
+    return paths
+
+
+def run_visualize(args: argparse.Namespace) -> int:
+    if not args.checkpoint:
+        raise MvfanError("give --checkpoint CKPT")
+    model, cfg, dataset, device, precision = _load(args)
+    indices = pick_frames(dataset, args.frames, args.num_frames)
+    paths = render_figures(model, cfg, dataset, indices, Path(args.out), device=device, precision=precision,
+                           score_threshold=args.score_threshold)
+    for path in paths:
+        print(path)
+    return 0
+
+
+def add_demo(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help="simulate a small VoD dataset, train MVFAN on it, evaluate and draw it (minutes, on a CPU)",
+                       description="The whole pipeline in one command (what `make demo` runs): simulate a VoD-format "
+                       "dataset, train the `demo` config (MVFAN at reduced size, bf16 on the CPU), evaluate it with the "
+                       "VoD protocol, print the table, and write figures and a markdown report to --out.")
+    p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo; replaced)")
+    p.add_argument("--frames", type=int, default=None, help="simulated frames (default: the demo's)")
+    p.add_argument("--max-steps", type=int, default=None, help="training steps (default: the demo config's)")
+    p.add_argument("--device", help="cpu, cuda, cuda:N or mps")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(run=run_demo)
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    from mvfan.engine.demo import DemoOptions, run_demo as demo
+
+    opts = DemoOptions(out=Path(args.out), seed=args.seed, device=args.device, progress=not args.no_progress)
+    if args.frames is not None:
+        opts = opts.replace(frames=args.frames)
+    if args.max_steps is not None:
+        opts = opts.replace(max_steps=args.max_steps)
+    demo(opts)
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    add_train(sub)
+    add_predict(sub)
+    add_visualize(sub)
+    add_demo(sub)
+
+
+__all__ = ["add_evaluate_checkpoint_options", "evaluate_checkpoint", "register", "render_figures", "pick_frames"]

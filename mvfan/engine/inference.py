@@ -1,0 +1,69 @@
+"""Inference over a dataset split: detections per frame, sharded over ranks, then scored or written."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional, Sequence
+
+import torch
+from tqdm import tqdm
+
+from mvfan.data.collate import collate
+from mvfan.data.dataset import RadarDataset
+from mvfan.data.vod import VodDataset
+from mvfan.engine.distributed import DistContext, all_gather_objects
+from mvfan.engine.precision import autocast
+from mvfan.errors import PathLike
+from mvfan.eval.detection_files import write_astyx_detections, write_vod_detections
+from mvfan.structures import Batch, Detections
+
+__all__ = ["predict_dataset", "write_detection_files"]
+
+
+def _batches(dataset: RadarDataset, indices: Sequence[int], batch_size: int, num_workers: int):
+    chunks = [list(indices[i : i + batch_size]) for i in range(0, len(indices), batch_size)]
+    return torch.utils.data.DataLoader(dataset, batch_sampler=chunks, collate_fn=collate, num_workers=num_workers)
+
+
+@torch.no_grad()
+def predict_batch(model: torch.nn.Module, batch: Batch, device: torch.device, precision: str) -> List[Detections]:
+    """Detections (on the CPU) of one batch; the model must be in eval mode."""
+    points = batch.points.to(device)
+    with autocast(precision, device):
+        output = model(points)
+    return [d.to("cpu") for d in model.decode(output, batch.frame_ids)]
+
+
+@torch.no_grad()
+def predict_dataset(model: torch.nn.Module, dataset: RadarDataset, *, batch_size: int = 8, device: torch.device,
+                    precision: str = "fp32", ctx: Optional[DistContext] = None, num_workers: int = 0,
+                    progress: bool = False, desc: str = "predict") -> List[Detections]:
+    """Detections of every frame of ``dataset``, in its order (empty frames give empty Detections).
+
+    With several ranks each runs its share (frames ``rank::world_size``) and every rank gets the
+    whole list back. The model's training flag is restored afterwards.
+    """
+    inner = getattr(model, "module", model)  # decode lives on the model itself, not on its DDP wrapper
+    rank, world = (ctx.rank, ctx.world_size) if ctx is not None else (0, 1)
+    indices = list(range(rank, len(dataset), world))
+    was_training = inner.training
+    inner.eval()
+    mine: List[Detections] = []
+    try:
+        loader = _batches(dataset, indices, batch_size, num_workers)
+        for batch in tqdm(loader, desc=desc, unit="batch", disable=not progress, leave=False, dynamic_ncols=True):
+            mine.extend(predict_batch(inner, batch, device, precision))
+    finally:
+        inner.train(was_training)
+    if world == 1:
+        return mine
+    gathered = all_gather_objects(mine, ctx)
+    order = {f: i for i, f in enumerate(dataset.frame_ids)}
+    return sorted((d for part in gathered for d in part), key=lambda d: order[d.frame_id])
+
+
+def write_detection_files(dataset: RadarDataset, detections: Sequence[Detections], out_dir: PathLike) -> List[Path]:
+    """One detection file per frame: VoD KITTI result files (camera frame) or Astyx JSON."""
+    if isinstance(dataset, VodDataset):
+        return write_vod_detections(out_dir, detections, dataset.load_calib)
+    return write_astyx_detections(out_dir, detections)

@@ -1,0 +1,427 @@
+"""The training loop: the paper's recipe, exact resume, data parallelism, validation, best checkpoint.
+
+A run lives in one folder::
+
+    RUN_DIR/config.yaml            the resolved config (loads back unchanged)
+    RUN_DIR/checkpoints/last.pt    everything needed to continue (written atomically)
+    RUN_DIR/checkpoints/best.pt    model + config of the best validation so far
+    RUN_DIR/metrics.jsonl          training and validation records (engine/logging.py)
+    RUN_DIR/tensorboard/           the same as TensorBoard event files
+    RUN_DIR/eval/step_NNNNNN.json  each validation's figures (the evaluation JSON layout)
+
+Every random choice is a function of ``train.seed``: the initial weights, the frame order of each
+epoch (engine/sampler.py) and the augmentations (seeded per frame and epoch by the dataset). A
+run resumed from ``last.pt`` therefore ends with the parameters of an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import shutil
+import signal
+import time
+from contextlib import contextmanager, nullcontext
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Dict, List, Optional
+
+import torch
+from tqdm import tqdm
+
+from mvfan.config import Config, dump_config
+from mvfan.data.build import build_dataset
+from mvfan.data.collate import collate
+from mvfan.engine import checkpoint as ckpt
+from mvfan.engine.distributed import DistContext, mean_over_ranks, setup, teardown
+from mvfan.engine.inference import predict_dataset
+from mvfan.engine.logging import MetricsLogger
+from mvfan.engine.precision import autocast, check_precision, make_grad_scaler
+from mvfan.engine.sampler import TrainBatchSampler, steps_per_epoch
+from mvfan.errors import MvfanError
+from mvfan.eval.protocol import HEADLINE_METRIC, ProtocolResult, metric_at
+from mvfan.eval.run import evaluate_detections
+from mvfan.model import build_model
+from mvfan.model.norm import recompute_batchnorm_stats
+
+__all__ = ["RunOptions", "TrainSummary", "Trainer", "train"]
+
+RUN_ARTEFACTS = ("checkpoints", "tensorboard", "eval", "metrics.jsonl", "config.yaml")
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """How a run is executed; none of these change its results.
+
+    Attributes:
+        data_root: dataset root (overrides ``data.root``).
+        device: ``cpu``, ``cuda``, ``cuda:N``, ``mps``; None picks CUDA when present.
+        num_workers: DataLoader workers (overrides ``train.num_workers``).
+        validate: validate during and after training (False: never, no best.pt).
+        progress: show the progress bar (rank 0).
+    """
+
+    data_root: Optional[str] = None
+    device: Optional[str] = None
+    num_workers: Optional[int] = None
+    validate: bool = True
+    progress: bool = True
+
+
+@dataclass
+class TrainSummary:
+    run_dir: Path
+    steps: int
+    total_steps: int
+    best: Optional[Dict[str, Any]]
+    final: Optional[ProtocolResult]
+    wall_s: float
+    skipped_steps: int
+    interrupted: bool = False
+    is_main: bool = True
+
+
+def prepare_run_dir(run_dir: Path, overwrite: bool) -> None:
+    """Create RUN_DIR; refuse to start over an existing run unless ``overwrite`` (then remove only its files)."""
+    if run_dir.exists() and not run_dir.is_dir():
+        raise MvfanError(f"--out {run_dir}: exists and is not a folder")
+    if (run_dir / "checkpoints" / "last.pt").exists() and not overwrite:
+        raise MvfanError(f"--out {run_dir}: holds a run already; `mvfan train --resume {run_dir}` continues it, "
+                         f"--overwrite starts it afresh")
+    if overwrite:
+        for name in RUN_ARTEFACTS:
+            path = run_dir / name
+            if path.is_dir():
+                shutil.rmtree(path)
+            elif path.exists():
+                path.unlink()
+    run_dir.mkdir(parents=True, exist_ok=True)
+
+
+class _StopFlag:
+    """SIGINT / SIGTERM ask the loop to stop at the next step boundary and save; a second one aborts."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._saved: Dict[int, Any] = {}
+
+    def __enter__(self) -> "_StopFlag":
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._saved[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self._saved.items():
+            signal.signal(sig, handler)
+
+
+class Trainer:
+    """One training run (a fresh one, or one resumed from its ``last.pt``)."""
+
+    def __init__(self, cfg: Config, run_dir: Path, options: RunOptions, ctx: DistContext,
+                 resume_state: Optional[Dict[str, Any]] = None) -> None:
+        self.cfg, self.run_dir, self.options, self.ctx = cfg, run_dir, options, ctx
+        t = cfg.train
+        self.device = ctx.device
+        check_precision(t.precision, self.device)
+        root = options.data_root or cfg.data.root
+        self.train_ds = build_dataset(cfg, cfg.data.train_split, train=True, root=root, seed=t.seed)
+        self.val_ds = build_dataset(cfg, cfg.data.val_split, train=False, root=root) if options.validate else None
+        self.num_workers = t.num_workers if options.num_workers is None else options.num_workers
+        self.micro = t.micro_batch_size or t.batch_size // ctx.world_size
+        self.steps_per_epoch = steps_per_epoch(len(self.train_ds), t.batch_size)
+        if self.steps_per_epoch == 0:
+            raise MvfanError(f"split {cfg.data.train_split!r} has {len(self.train_ds)} frames, fewer than train.batch_size "
+                             f"{t.batch_size}: lower the batch size (--set train.batch_size=N)")
+        TrainBatchSampler(len(self.train_ds), t.batch_size, self.micro, seed=t.seed, epoch=0, world_size=ctx.world_size)
+        planned = t.epochs * self.steps_per_epoch
+        self.total_steps = min(planned, t.max_steps) if t.max_steps else planned
+        self.best_metric = t.best_metric or HEADLINE_METRIC[cfg.data.dataset]
+
+        torch.manual_seed(t.seed)
+        model = build_model(cfg).to(self.device)
+        self.model = model
+        self.optimizer = torch.optim.AdamW(model.parameters(), lr=t.lr / t.div_factor, weight_decay=t.weight_decay,
+                                           betas=(t.momentum_range[1], 0.999))
+        self.scheduler = torch.optim.lr_scheduler.OneCycleLR(
+            self.optimizer, max_lr=t.lr, total_steps=self.total_steps, pct_start=t.pct_start, div_factor=t.div_factor,
+            final_div_factor=t.final_div_factor, base_momentum=t.momentum_range[0], max_momentum=t.momentum_range[1],
+        )
+        self.scaler = make_grad_scaler(t.precision, self.device)
+        self.step = self.epoch = self.step_in_epoch = self.skipped_steps = 0
+        self.best: Optional[Dict[str, Any]] = None
+        self.elapsed_before = 0.0
+        if resume_state is not None:
+            self._restore(resume_state)
+        self.ddp = self._wrap(model)
+        self.logger = MetricsLogger(run_dir, enabled=ctx.is_main, resume_step=self.step if resume_state is not None else None)
+
+    # ------------------------------------------------------------------ state
+
+    def _wrap(self, model: torch.nn.Module) -> torch.nn.Module:
+        if not self.ctx.distributed:
+            return model
+        device_ids = [self.device.index] if self.device.type == "cuda" else None
+        return torch.nn.parallel.DistributedDataParallel(model, device_ids=device_ids)
+
+    def _restore(self, state: Dict[str, Any]) -> None:
+        if state.get("optimizer") is None:
+            raise MvfanError("this checkpoint holds a model only (best.pt); resume from checkpoints/last.pt")
+        if state.get("total_steps") != self.total_steps:
+            raise MvfanError(f"checkpoint planned {state.get('total_steps')} steps but this run plans {self.total_steps}: the training "
+                             "split or the schedule changed since it was written")
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        if self.scaler is not None and state.get("scaler"):
+            self.scaler.load_state_dict(state["scaler"])
+        self.step, self.epoch, self.step_in_epoch = int(state["step"]), int(state["epoch"]), int(state["step_in_epoch"])
+        self.skipped_steps = int(state.get("skipped_steps", 0))
+        self.best = state.get("best")
+        self.elapsed_before = float(state.get("elapsed_s", 0.0))
+        ckpt.restore_rng(state.get("rng"))
+
+    def _state(self, full: bool, elapsed: float) -> Dict[str, Any]:
+        state: Dict[str, Any] = {
+            "config": ckpt.config_state(self.cfg), "model": ckpt.model_state(self.model), "step": self.step,
+            "epoch": self.epoch, "step_in_epoch": self.step_in_epoch, "total_steps": self.total_steps,
+            "best": self.best, "elapsed_s": elapsed, "validate": self.options.validate,
+        }
+        if full:
+            state.update(optimizer=self.optimizer.state_dict(), scheduler=self.scheduler.state_dict(),
+                         scaler=None if self.scaler is None else self.scaler.state_dict(), rng=ckpt.capture_rng(),
+                         skipped_steps=self.skipped_steps)
+        return state
+
+    def save_last(self, elapsed: float) -> None:
+        if self.ctx.is_main:
+            ckpt.save_checkpoint(self.run_dir / "checkpoints" / "last.pt", self._state(True, elapsed))
+
+    # ------------------------------------------------------------------ steps
+
+    def _loader(self, epoch: int, start_step: int, whole_batches: bool = False) -> torch.utils.data.DataLoader:
+        """This rank's micro-batches from ``start_step`` of ``epoch`` (``whole_batches``: every rank's, in order)."""
+        t = self.cfg.train
+        self.train_ds.set_epoch(epoch)
+        rank, world = (0, 1) if whole_batches else (self.ctx.rank, self.ctx.world_size)
+        sampler = TrainBatchSampler(len(self.train_ds), t.batch_size, self.micro, seed=t.seed, epoch=epoch,
+                                    rank=rank, world_size=world, start_step=start_step)
+        return torch.utils.data.DataLoader(self.train_ds, batch_sampler=sampler, collate_fn=collate,
+                                           num_workers=self.num_workers, pin_memory=self.device.type == "cuda")
+
+    def train_step(self, micro_batches: List[Any]) -> Dict[str, float]:
+        """One optimizer step over this rank's micro-batches; returns the losses averaged over ranks."""
+        t = self.cfg.train
+        inner = self.model
+        self.ddp.train()
+        self.optimizer.zero_grad(set_to_none=True)
+        n = len(micro_batches)
+        sums: Dict[str, float] = {}
+        for j, batch in enumerate(micro_batches):
+            batch = batch.to(self.device)
+            sync = nullcontext() if not self.ctx.distributed or j == n - 1 else self.ddp.no_sync()
+            with sync:
+                with autocast(t.precision, self.device):
+                    output = self.ddp(batch.points)
+                losses = inner.loss(output, batch)
+                scaled = losses.total / n
+                (self.scaler.scale(scaled) if self.scaler is not None else scaled).backward()
+            for key, value in losses.as_dict().items():
+                sums[key] = sums.get(key, 0.0) + value / n
+        if self.scaler is not None:
+            self.scaler.unscale_(self.optimizer)
+        params = [p for p in inner.parameters() if p.grad is not None]
+        max_norm = t.grad_clip_norm if t.grad_clip_norm > 0 else float("inf")
+        grad_norm = float(torch.nn.utils.clip_grad_norm_(params, max_norm)) if params else 0.0
+        if self.scaler is not None:
+            self.scaler.step(self.optimizer)
+            self.scaler.update()
+        elif math.isfinite(grad_norm):
+            self.optimizer.step()
+        else:
+            self.skipped_steps += 1
+            tqdm.write(f"mvfan train: step {self.step + 1}: non-finite gradient norm; the update is skipped "
+                       f"({self.skipped_steps} skipped so far)")
+        self.scheduler.step()
+        stats = {f"loss_{k}": v for k, v in sums.items()}
+        stats["grad_norm"] = grad_norm if math.isfinite(grad_norm) else -1.0
+        return stats
+
+    def _record(self, stats: Dict[str, float], frames_per_s: float, elapsed: float) -> Dict[str, Any]:
+        loss = {k[len("loss_"):]: v for k, v in stats.items() if k.startswith("loss_")}
+        return {"kind": "train", "step": self.step, "epoch": self.epoch, "lr": self.scheduler.get_last_lr()[0],
+                "loss": loss, "grad_norm": stats["grad_norm"], "frames_per_s": frames_per_s, "time_s": round(elapsed, 3)}
+
+    # ------------------------------------------------------------------ validation
+
+    def precise_bn(self) -> None:
+        """Recompute BatchNorm statistics over the first training micro-batches of this epoch.
+
+        Every rank uses the same micro-batches (those a single process would see), so the statistics
+        agree across ranks and with a single-process run.
+        """
+        n = self.cfg.train.precise_bn_batches
+        if n == 0:
+            return
+        loader = self._loader(self.epoch, 0, whole_batches=True)
+        batches = (b for i, b in zip(range(n), loader))
+        precision = self.cfg.train.precision
+
+        def forward(model, batch):
+            with autocast(precision, self.device):
+                return model(batch.points.to(self.device))
+
+        recompute_batchnorm_stats(self.model, batches, forward)
+
+    def validate(self, elapsed: float) -> Optional[ProtocolResult]:
+        if self.val_ds is None:
+            return None
+        self.precise_bn()
+        dets = predict_dataset(self.model, self.val_ds, batch_size=self.micro, device=self.device,
+                               precision=self.cfg.train.precision, ctx=self.ctx, num_workers=self.num_workers,
+                               progress=self.options.progress and self.ctx.is_main, desc="validate")
+        if not self.ctx.is_main:
+            return None
+        result = evaluate_detections(self.val_ds, dets)
+        value = metric_at(result.metrics, self.best_metric)
+        result.write_json(_eval_path(self.run_dir, self.step))
+        improved = self.best is None or value > self.best["value"]
+        if improved:
+            self.best = {"metric": self.best_metric, "value": value, "step": self.step, "epoch": self.epoch}
+            state = self._state(False, elapsed)
+            state["metrics"] = result.metrics
+            ckpt.save_checkpoint(self.run_dir / "checkpoints" / "best.pt", state)
+        self.logger.log({"kind": "val", "step": self.step, "epoch": self.epoch, "split": self.cfg.data.val_split,
+                         "headline": self.best_metric, "value": value, "metrics": result.metrics, "time_s": round(elapsed, 3)})
+        tqdm.write(f"mvfan train: step {self.step}: {self.cfg.data.val_split} {self.best_metric} = {value:.2f} "
+                   f"(best {self.best['value']:.2f} at step {self.best['step']})")
+        return result
+
+    # ------------------------------------------------------------------ the loop
+
+    def run(self) -> TrainSummary:
+        t = self.cfg.train
+        if self.step >= self.total_steps:
+            if self.ctx.is_main:
+                print(f"mvfan train: {self.run_dir} finished all {self.total_steps} steps already; nothing to resume")
+            return TrainSummary(self.run_dir, self.step, self.total_steps, self.best, None, self.elapsed_before, self.skipped_steps,
+                                is_main=self.ctx.is_main)
+        start = time.perf_counter()
+        elapsed = lambda: self.elapsed_before + time.perf_counter() - start  # noqa: E731
+        bar = tqdm(total=self.total_steps, initial=self.step, desc="train", unit="step", dynamic_ncols=True,
+                   disable=not (self.options.progress and self.ctx.is_main))
+        final: Optional[ProtocolResult] = None
+        validated_at = -1
+        interrupted = False
+        with _StopFlag() as stop:
+            try:
+                while self.step < self.total_steps and not interrupted:
+                    loader = iter(self._loader(self.epoch, self.step_in_epoch))
+                    n_micro = t.batch_size // self.ctx.world_size // self.micro
+                    while self.step_in_epoch < self.steps_per_epoch and self.step < self.total_steps:
+                        tick = time.perf_counter()
+                        stats = self.train_step([next(loader) for _ in range(n_micro)])
+                        stats["stop"] = float(stop.requested)
+                        stats = mean_over_ranks(stats, self.ctx)
+                        self.step += 1
+                        self.step_in_epoch += 1
+                        fps = t.batch_size / max(time.perf_counter() - tick, 1e-9)
+                        if self.step % t.log_every_steps == 0 or self.step == self.total_steps:
+                            self.logger.log(self._record(stats, fps, elapsed()))
+                        bar.set_postfix(loss=f"{stats['loss_total']:.3f}", lr=f"{self.scheduler.get_last_lr()[0]:.2e}",
+                                        epoch=self.epoch + 1, refresh=False)
+                        bar.update(1)
+                        if stats["stop"] > 0:
+                            interrupted = True
+                            break
+                        if t.checkpoint_every_steps and self.step % t.checkpoint_every_steps == 0:
+                            self.save_last(elapsed())
+                    if interrupted:
+                        break
+                    if self.step_in_epoch == self.steps_per_epoch:
+                        self.epoch += 1
+                        self.step_in_epoch = 0
+                        due = t.eval_every_epochs and self.epoch % t.eval_every_epochs == 0
+                        if due and self.step < self.total_steps:
+                            final = self.validate(elapsed())
+                            validated_at = self.step
+                    self.save_last(elapsed())
+                if not interrupted and validated_at != self.step:
+                    final = self.validate(elapsed())
+                self.save_last(elapsed())
+            finally:
+                bar.close()
+                self.logger.close()
+        if interrupted and self.ctx.is_main:
+            print(f"mvfan train: stopped at step {self.step} of {self.total_steps}; the checkpoint is saved: "
+                  f"`mvfan train --resume {self.run_dir}` continues the run")
+        return TrainSummary(self.run_dir, self.step, self.total_steps, self.best, final, elapsed(), self.skipped_steps, interrupted,
+                            is_main=self.ctx.is_main)
+
+
+def _eval_path(run_dir: Path, step: int) -> Path:
+    path = run_dir / "eval" / f"step_{step:06d}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def train(cfg: Optional[Config], run_dir: Path, options: RunOptions = RunOptions(), *, resume: bool = False,
+          overwrite: bool = False) -> TrainSummary:
+    """Train ``cfg`` into ``run_dir``, or (``resume=True``) continue the run saved there.
+
+    Under ``torchrun`` each process calls this; rank 0 logs and writes files.
+    """
+    run_dir = Path(run_dir)
+    ctx = setup(options.device)
+    try:
+        state = None
+        if resume:
+            path = run_dir / "checkpoints" / "last.pt"
+            if not path.is_file():
+                raise MvfanError(f"--resume {run_dir}: no checkpoints/last.pt there (is it a run folder?)")
+            state = ckpt.load_checkpoint(path)
+            cfg = ckpt.checkpoint_config(state, path)
+            # A run started with --no-val stays without validation when resumed.
+            options = dataclasses.replace(options, validate=options.validate and bool(state.get("validate", True)))
+        elif ctx.is_main:
+            prepare_run_dir(run_dir, overwrite)
+        if cfg is None or cfg.model is None:
+            raise MvfanError("the config has no model section; use a model config such as vod_mvfan (`mvfan configs` lists them)")
+        if options.data_root:
+            # The stored config names the data it was trained on, so predict / evaluate need no --data-root.
+            cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, root=str(Path(options.data_root).resolve())))
+        if ctx.is_main:
+            (run_dir / "config.yaml").write_text(dump_config(cfg), encoding="utf-8")
+        with _deterministic_on_cpu(ctx.device):
+            trainer = Trainer(cfg, run_dir, options, ctx, resume_state=state)
+            return trainer.run()
+    finally:
+        teardown(ctx)
+
+
+@contextmanager
+def _deterministic_on_cpu(device: torch.device):
+    """On the CPU, use torch's deterministic kernels while training.
+
+    The backward of advanced indexing (``x[idx]`` with repeated indices: the kNN gathers, FPS and
+    3-NN interpolation) accumulates with threads in whatever order they run, so under machine load
+    two runs differ in the last bits. The deterministic variant sorts first; the cost is small on a
+    CPU. On CUDA torch's default kernels are kept (their deterministic variants are slow or absent).
+    """
+    if device.type != "cpu":
+        yield
+        return
+    previous, previous_warn = torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled()
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(previous, warn_only=previous_warn)

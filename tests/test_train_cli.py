@@ -1,0 +1,145 @@
+"""Training end to end through the command line: train, evaluate --checkpoint, predict, visualize, resume."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from mvfan.cli import main
+from mvfan.config import load_config
+from mvfan.engine.checkpoint import load_checkpoint
+from mvfan.engine.logging import read_metrics
+from mvfan.sim import write_dataset
+
+from engine_helpers import PROJECT, TINY, mvfan_cmd, run_mvfan, set_args
+
+
+@pytest.fixture(scope="module")
+def vod_sim(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("sim_vod_train")
+    write_dataset("vod", root, 24, seed=1, progress=False, val_fraction=0.25)  # 18 train, 6 val frames
+    return root
+
+
+def _val_ids(root: Path):
+    return (root / "ImageSets" / "val.txt").read_text().split()
+
+
+def test_train_then_evaluate_predict_and_visualize_through_the_cli(vod_sim, tmp_path, capsys):
+    run = tmp_path / "run"
+    args = ["train", "--config", "vod_mvfan", "--data-root", str(vod_sim), "--out", str(run), *set_args(TINY),
+            "--epochs", "2", "--no-progress"]
+    assert main(args) == 0  # 18 // 4 = 4 steps an epoch
+    out = capsys.readouterr().out
+    assert "Entire annotated area" in out and f"{run}: 8 of 8 steps" in out
+
+    records = read_metrics(run / "metrics.jsonl")
+    train = [r for r in records if r["kind"] == "train"]
+    assert [r["step"] for r in train] == list(range(1, 9))
+    assert all(set(r["loss"]) == {"total", "cls", "loc", "dir", "dir_cls", "ax"} and r["loss"]["total"] > 0 for r in train)
+    assert train[0]["lr"] < train[2]["lr"] and train[-1]["lr"] < train[2]["lr"]  # one cycle: warm up, then anneal
+    val = [r for r in records if r["kind"] == "val"]
+    assert len(val) == 1 and val[0]["step"] == 8 and val[0]["headline"] == "entire_area.mAP.3d.r11"
+    assert list((run / "tensorboard").glob("events.out.tfevents.*"))
+    stored = load_config(run / "config.yaml")
+    assert stored.data.root == str(vod_sim.resolve()) and stored.model == load_config("vod_mvfan", TINY).model
+    last = run / "checkpoints" / "last.pt"
+    state = load_checkpoint(last)
+    assert state["step"] == 8 and state["epoch"] == 2 and state["optimizer"] is not None
+    assert load_checkpoint(run / "checkpoints" / "best.pt")["best"]["step"] == 8
+    # A second `train` into the same folder is refused rather than overwriting the run.
+    assert main(args) == 2
+    assert "holds a run already" in capsys.readouterr().err
+
+    in_memory = tmp_path / "in_memory.json"
+    assert main(["evaluate", "--checkpoint", str(last), "--json", str(in_memory), "--no-progress"]) == 0
+    pred = tmp_path / "pred"
+    assert main(["predict", "--checkpoint", str(last), "--out", str(pred), "--no-progress"]) == 0
+    assert sorted(p.stem for p in pred.iterdir()) == sorted(_val_ids(vod_sim))
+    from_files = tmp_path / "from_files.json"
+    assert main(["evaluate", "--dataset", "vod", "--data-root", str(vod_sim), "--pred-dir", str(pred), "--json", str(from_files)]) == 0
+    a, b = json.loads(in_memory.read_text()), json.loads(from_files.read_text())
+    assert a == b  # the files hold exactly what in-memory evaluation scores
+    assert a == json.loads((run / "eval" / "step_000008.json").read_text())  # and what training's validation saw
+
+    # A threshold no score reaches: every frame still gets its (empty) file.
+    empty = tmp_path / "empty"
+    assert main(["predict", "--checkpoint", str(last), "--out", str(empty), "--score-threshold", "1.0", "--no-progress"]) == 0
+    files = sorted(empty.iterdir())
+    assert len(files) == len(_val_ids(vod_sim)) and all(p.read_text() == "" for p in files)
+    assert main(["predict", "--checkpoint", str(last), "--out", str(empty), "--no-progress"]) == 2  # would mix two runs
+    assert "use an empty folder or --overwrite" in capsys.readouterr().err
+
+    figs = tmp_path / "figs"
+    assert main(["visualize", "--checkpoint", str(last), "--out", str(figs), "--num-frames", "2", "--no-progress"]) == 0
+    pngs = sorted(figs.glob("*.png"))
+    assert len(pngs) == 2 and all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
+
+
+def test_cli_errors_are_one_line(tmp_path, capsys):
+    assert main(["train", "--config", "vod", "--out", str(tmp_path / "r"), "--data-root", str(tmp_path)]) == 2
+    assert "no model section" in capsys.readouterr().err
+    assert main(["train", "--resume", str(tmp_path), "--epochs", "3"]) == 2
+    assert "--epochs cannot be combined with it" in capsys.readouterr().err
+    assert main(["train", "--resume", str(tmp_path)]) == 2
+    assert "no checkpoints/last.pt there" in capsys.readouterr().err
+    assert main(["evaluate", "--checkpoint", str(tmp_path / "x.pt")]) == 2
+    assert "checkpoint not found" in capsys.readouterr().err
+    assert main(["evaluate", "--data-root", str(tmp_path)]) == 2
+    assert "exactly one of --pred-dir" in capsys.readouterr().err
+
+
+def _wait_for_step(run: Path, step: int, proc: subprocess.Popen, timeout: float = 240.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        records = read_metrics(run / "metrics.jsonl")
+        if any(r.get("step", 0) >= step for r in records):
+            return
+        if proc.poll() is not None:
+            raise AssertionError(f"training ended (exit {proc.returncode}) before step {step}: {proc.stderr.read()}")
+        time.sleep(0.01)
+    raise AssertionError(f"no step {step} within {timeout} s")
+
+
+def _params(run: Path):
+    state = load_checkpoint(run / "checkpoints" / "last.pt")
+    return state, state["model"]
+
+
+def test_killed_and_interrupted_runs_resume_to_the_uninterrupted_parameters(vod_sim, tmp_path):
+    common = ["--config", "vod_mvfan", "--data-root", str(vod_sim), *set_args(TINY + ["train.checkpoint_every_steps=3"]),
+              "--epochs", "4", "--no-val", "--no-progress"]  # 16 steps
+    reference = tmp_path / "reference"
+    run_mvfan("train", *common, "--out", str(reference))
+    ref_state, ref_model = _params(reference)
+    assert ref_state["step"] == 16
+
+    for how, runs in (("kill", "killed"), ("interrupt", "interrupted")):
+        run = tmp_path / runs
+        proc = subprocess.Popen(mvfan_cmd("train", *common, "--out", str(run)), cwd=PROJECT, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+        _wait_for_step(run, 7, proc)
+        if how == "kill":
+            proc.kill()  # SIGKILL: no chance to save anything
+            proc.wait()
+            assert proc.returncode == -signal.SIGKILL
+        else:
+            proc.send_signal(signal.SIGINT)  # Ctrl-C: stop at the step boundary and save
+            stdout, _ = proc.communicate(timeout=120)
+            assert proc.returncode == 130 and "`mvfan train --resume" in stdout
+            assert load_checkpoint(run / "checkpoints" / "last.pt")["step"] < 16
+        run_mvfan("train", "--resume", str(run), "--no-progress")
+        state, model = _params(run)
+        assert state["step"] == 16
+        for key, value in ref_model.items():
+            assert torch.equal(value, model[key]), (how, key)
+        ref_opt, opt = ref_state["optimizer"]["state"], state["optimizer"]["state"]
+        assert all(torch.equal(ref_opt[i]["exp_avg"], opt[i]["exp_avg"]) for i in ref_opt)
+        losses = lambda r: [(x["step"], x["loss"]["total"]) for x in read_metrics(r / "metrics.jsonl")]  # noqa: E731
+        assert losses(run) == losses(reference)
