@@ -16,14 +16,19 @@ eval/. Under `torchrun --nproc_per_node N -m mvfan train ...` it trains data-par
 """
 
 
-def _common_inference(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", help="checkpoint file (RUN_DIR/checkpoints/best.pt or last.pt); the model is rebuilt from it alone")
-    p.add_argument("--data-root", help="dataset root (default: data.root of the checkpoint's config)")
-    p.add_argument("--split", default="val", help="split to run on (default val)")
+def _runtime_options(p: argparse.ArgumentParser) -> None:
+    """How a checkpoint is run (none of these change which model is run)."""
     p.add_argument("--batch-size", type=int, default=8, help="frames per forward pass (default 8)")
     p.add_argument("--device", help="cpu, cuda, cuda:N or mps (default: CUDA when available, else CPU)")
     p.add_argument("--precision", choices=("fp32", "bf16", "fp16"), help="default: the checkpoint's train.precision")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _common_inference(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoint", help="checkpoint file (RUN_DIR/checkpoints/best.pt or last.pt); the model is rebuilt from it alone")
+    p.add_argument("--data-root", help="dataset root (default: data.root of the checkpoint's config)")
+    p.add_argument("--split", default="val", help="split to run on (default val)")
+    _runtime_options(p)
 
 
 def add_train(sub: argparse._SubParsersAction) -> None:
@@ -140,10 +145,7 @@ def run_predict(args: argparse.Namespace) -> int:
 
 def add_evaluate_checkpoint_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", help="score a checkpoint instead: run it on the split and evaluate in memory (no --pred-dir)")
-    p.add_argument("--batch-size", type=int, default=8, help="with --checkpoint: frames per forward pass (default 8)")
-    p.add_argument("--device", help="with --checkpoint: cpu, cuda, cuda:N or mps")
-    p.add_argument("--precision", choices=("fp32", "bf16", "fp16"), help="with --checkpoint: default the checkpoint's train.precision")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _runtime_options(p)
 
 
 def evaluate_checkpoint(args: argparse.Namespace):

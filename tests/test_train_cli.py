@@ -143,3 +143,18 @@ def test_killed_and_interrupted_runs_resume_to_the_uninterrupted_parameters(vod_
         assert all(torch.equal(ref_opt[i]["exp_avg"], opt[i]["exp_avg"]) for i in ref_opt)
         losses = lambda r: [(x["step"], x["loss"]["total"]) for x in read_metrics(r / "metrics.jsonl")]  # noqa: E731
         assert losses(run) == losses(reference)
+
+
+def test_demo_runs_end_to_end_at_a_small_size(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--frames", "24", "--max-steps", "3", "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    assert "Entire annotated area" in printed and "entire-area 3D mAP" in printed
+    report = (out / "report.md").read_text()
+    assert "## Evaluation" in report and "Entire annotated area" in report
+    figures = sorted((out / "figures").glob("*.png"))
+    assert figures and all(f"figures/{p.name}" in report for p in figures)
+    assert json.loads((out / "results.json").read_text())["entire_area"]["mAP"]["3d"]["r11"] >= 0.0
+    val_ids = _val_ids(out / "data")
+    assert sorted(p.stem for p in (out / "detections").iterdir()) == sorted(val_ids)
+    assert load_checkpoint(out / "run" / "checkpoints" / "last.pt")["step"] == 3

@@ -411,17 +411,22 @@ def train(cfg: Optional[Config], run_dir: Path, options: RunOptions = RunOptions
 def _deterministic_on_cpu(device: torch.device):
     """On the CPU, use torch's deterministic kernels while training.
 
-    The backward of advanced indexing (``x[idx]`` with repeated indices: the kNN gathers, FPS and
-    3-NN interpolation) accumulates with threads in whatever order they run, so under machine load
-    two runs differ in the last bits. The deterministic variant sorts first; the cost is small on a
-    CPU. On CUDA torch's default kernels are kept (their deterministic variants are slow or absent).
+    The CPU backward of advanced indexing (``x[idx]`` with repeated indices, as in the 3-NN
+    interpolation and the pillar-to-point gathers) adds with atomics in whatever order the threads
+    run, so under machine load two runs differ in the last bits. The deterministic variant sorts
+    first; benchmarks/bench_train.py measures no difference in step time on a CPU. On CUDA torch's
+    default kernels are kept (their deterministic variants are slow or absent).
     """
     if device.type != "cpu":
         yield
         return
     previous, previous_warn = torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled()
+    previous_fill = torch.utils.deterministic.fill_uninitialized_memory
     torch.use_deterministic_algorithms(True, warn_only=True)
+    # Filling every new tensor with NaN (a debugging aid of deterministic mode) only costs time here.
+    torch.utils.deterministic.fill_uninitialized_memory = False
     try:
         yield
     finally:
         torch.use_deterministic_algorithms(previous, warn_only=previous_warn)
+        torch.utils.deterministic.fill_uninitialized_memory = previous_fill
