@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import List
 
 from mvfan.errors import MvfanError
 
@@ -174,39 +173,9 @@ def add_visualize(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(run=run_visualize)
 
 
-def pick_frames(dataset, wanted: List[str], count: int) -> List[int]:
-    """Indices of the named frames, or of the ``count`` frames with the most labelled objects."""
-    index = {f: i for i, f in enumerate(dataset.frame_ids)}
-    if wanted:
-        unknown = [f for f in wanted if f not in index]
-        if unknown:
-            raise MvfanError(f"--frame {unknown[0]}: not in this split ({len(dataset)} frames, e.g. {', '.join(dataset.frame_ids[:3])})")
-        return [index[f] for f in wanted]
-    if count < 1:
-        raise MvfanError(f"--num-frames: must be >= 1, got {count}")
-    counts = [(-int((dataset[i].labels >= 0).sum()), i) for i in range(len(dataset))]
-    return [i for _, i in sorted(counts)[:count]]
-
-
-def render_figures(model, cfg, dataset, indices: List[int], out: Path, *, device, precision: str,
-                   score_threshold: float) -> List[Path]:
-    """One BEV PNG per frame with the model's detections."""
-    from mvfan.data.collate import collate
-    from mvfan.engine.inference import predict_batch
-    from mvfan.viz import render_frame
-
-    model.eval()
-    paths = []
-    for i in indices:
-        frame = dataset[i]
-        det = predict_batch(model, collate([frame]), device, precision)[0]
-        paths.append(render_frame(out / f"{frame.frame_id}.png", frame, det, point_range_m=cfg.data.point_range_m,
-                                  score_threshold=score_threshold,
-                                  title=f"{cfg.data.dataset} frame {frame.frame_id}: ground truth and predictions (score >= {score_threshold:g})"))
-    return paths
-
-
 def run_visualize(args: argparse.Namespace) -> int:
+    from mvfan.viz.figures import pick_frames, render_figures
+
     if not args.checkpoint:
         raise MvfanError("give --checkpoint CKPT")
     model, cfg, dataset, device, precision = _load(args)
@@ -223,7 +192,8 @@ def add_demo(sub: argparse._SubParsersAction) -> None:
                        description="The whole pipeline in one command (what `make demo` runs): simulate a VoD-format "
                        "dataset, train the `demo` config (MVFAN at reduced size, bf16 on the CPU), evaluate it with the "
                        "VoD protocol, print the table, and write figures and a markdown report to --out.")
-    p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo; replaced)")
+    p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo); its data/, run/, detections/ "
+                   "and figures/ are replaced, other files are left alone")
     p.add_argument("--frames", type=int, default=None, help="simulated frames (default: the demo's)")
     p.add_argument("--max-steps", type=int, default=None, help="training steps (default: the demo config's)")
     p.add_argument("--device", help="cpu, cuda, cuda:N or mps")
@@ -239,6 +209,8 @@ def run_demo(args: argparse.Namespace) -> int:
     if args.frames is not None:
         opts = opts.replace(frames=args.frames)
     if args.max_steps is not None:
+        if args.max_steps < 1:
+            raise MvfanError(f"--max-steps: must be >= 1, got {args.max_steps}")
         opts = opts.replace(max_steps=args.max_steps)
     demo(opts)
     return 0
@@ -251,4 +223,4 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_demo(sub)
 
 
-__all__ = ["add_evaluate_checkpoint_options", "evaluate_checkpoint", "register", "render_figures", "pick_frames"]
+__all__ = ["add_evaluate_checkpoint_options", "evaluate_checkpoint", "register"]

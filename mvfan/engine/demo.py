@@ -57,7 +57,6 @@ def _prepare(out: Path) -> None:
 
 def run_demo(opts: DemoOptions) -> Path:
     """Run the whole demo; returns the report's path. Prints the evaluation table."""
-    from mvfan.cli_run import pick_frames, render_figures
     from mvfan.data.build import build_dataset
     from mvfan.engine.checkpoint import load_model
     from mvfan.engine.distributed import select_device
@@ -66,6 +65,7 @@ def run_demo(opts: DemoOptions) -> Path:
     from mvfan.eval.report import format_result
     from mvfan.eval.run import evaluate_detections
     from mvfan.sim import write_dataset
+    from mvfan.viz.figures import pick_frames, render_figures
 
     if opts.frames < 20:
         raise MvfanError(f"--frames: the demo needs at least 20 frames, got {opts.frames}")

@@ -19,9 +19,8 @@ from __future__ import annotations
 import dataclasses
 import math
 import shutil
-import signal
 import time
-from contextlib import contextmanager, nullcontext
+from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, List, Optional
@@ -37,6 +36,7 @@ from mvfan.engine.distributed import DistContext, mean_over_ranks, setup, teardo
 from mvfan.engine.inference import predict_dataset
 from mvfan.engine.logging import MetricsLogger
 from mvfan.engine.precision import autocast, check_precision, make_grad_scaler
+from mvfan.engine.runtime import StopFlag, deterministic_on_cpu
 from mvfan.engine.sampler import TrainBatchSampler, steps_per_epoch
 from mvfan.errors import MvfanError
 from mvfan.eval.protocol import HEADLINE_METRIC, ProtocolResult, metric_at
@@ -98,31 +98,6 @@ def prepare_run_dir(run_dir: Path, overwrite: bool) -> None:
     run_dir.mkdir(parents=True, exist_ok=True)
 
 
-class _StopFlag:
-    """SIGINT / SIGTERM ask the loop to stop at the next step boundary and save; a second one aborts."""
-
-    def __init__(self) -> None:
-        self.requested = False
-        self._saved: Dict[int, Any] = {}
-
-    def __enter__(self) -> "_StopFlag":
-        import threading
-
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self._saved[sig] = signal.signal(sig, self._handle)
-        return self
-
-    def _handle(self, signum, frame) -> None:
-        if self.requested:
-            raise KeyboardInterrupt
-        self.requested = True
-
-    def __exit__(self, *exc) -> None:
-        for sig, handler in self._saved.items():
-            signal.signal(sig, handler)
-
-
 class Trainer:
     """One training run (a fresh one, or one resumed from its ``last.pt``)."""
 
@@ -141,6 +116,7 @@ class Trainer:
         if self.steps_per_epoch == 0:
             raise MvfanError(f"split {cfg.data.train_split!r} has {len(self.train_ds)} frames, fewer than train.batch_size "
                              f"{t.batch_size}: lower the batch size (--set train.batch_size=N)")
+        # Fails now, not after loading the model, when the batch does not split over the processes.
         TrainBatchSampler(len(self.train_ds), t.batch_size, self.micro, seed=t.seed, epoch=0, world_size=ctx.world_size)
         planned = t.epochs * self.steps_per_epoch
         self.total_steps = min(planned, t.max_steps) if t.max_steps else planned
@@ -321,7 +297,7 @@ class Trainer:
         final: Optional[ProtocolResult] = None
         validated_at = -1
         interrupted = False
-        with _StopFlag() as stop:
+        with StopFlag() as stop:
             try:
                 while self.step < self.total_steps and not interrupted:
                     loader = iter(self._loader(self.epoch, self.step_in_epoch))
@@ -400,33 +376,8 @@ def train(cfg: Optional[Config], run_dir: Path, options: RunOptions = RunOptions
             cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, root=str(Path(options.data_root).resolve())))
         if ctx.is_main:
             (run_dir / "config.yaml").write_text(dump_config(cfg), encoding="utf-8")
-        with _deterministic_on_cpu(ctx.device):
+        with deterministic_on_cpu(ctx.device):
             trainer = Trainer(cfg, run_dir, options, ctx, resume_state=state)
             return trainer.run()
     finally:
         teardown(ctx)
-
-
-@contextmanager
-def _deterministic_on_cpu(device: torch.device):
-    """On the CPU, use torch's deterministic kernels while training.
-
-    The CPU backward of advanced indexing (``x[idx]`` with repeated indices, as in the 3-NN
-    interpolation and the pillar-to-point gathers) adds with atomics in whatever order the threads
-    run, so under machine load two runs differ in the last bits. The deterministic variant sorts
-    first; benchmarks/bench_train.py measures no difference in step time on a CPU. On CUDA torch's
-    default kernels are kept (their deterministic variants are slow or absent).
-    """
-    if device.type != "cpu":
-        yield
-        return
-    previous, previous_warn = torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled()
-    previous_fill = torch.utils.deterministic.fill_uninitialized_memory
-    torch.use_deterministic_algorithms(True, warn_only=True)
-    # Filling every new tensor with NaN (a debugging aid of deterministic mode) only costs time here.
-    torch.utils.deterministic.fill_uninitialized_memory = False
-    try:
-        yield
-    finally:
-        torch.use_deterministic_algorithms(previous, warn_only=previous_warn)
-        torch.utils.deterministic.fill_uninitialized_memory = previous_fill
