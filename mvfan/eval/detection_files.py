@@ -37,9 +37,9 @@ from mvfan.sim.files import write_atomic
 from mvfan.structures import Detections
 
 __all__ = [
-    "ScoredAstyxObject", "astyx_detection_json", "astyx_detection_records", "vod_detection_records", "read_astyx_dir", "read_kitti_dir", "vod_detection_objects",
-    "write_astyx_detection_file", "write_astyx_detections", "write_vod_detection_file", "write_vod_detections",
-    "yaw_to_quaternion",
+    "ScoredAstyxObject", "astyx_detection_json", "astyx_detection_records", "read_astyx_dir", "read_kitti_dir",
+    "vod_detection_objects", "vod_detection_records", "write_astyx_detection_file", "write_astyx_detections",
+    "write_vod_detection_file", "write_vod_detections", "yaw_to_quaternion",
 ]
 
 # Frame ids become file names: the characters ImageSets lists allow (mvfan.data.dataset), nothing else.
