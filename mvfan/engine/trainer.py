@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import shutil
+import sys
 import time
 from contextlib import nullcontext
 from dataclasses import dataclass
@@ -263,7 +264,8 @@ class Trainer:
         self.precise_bn()
         dets = predict_dataset(self.model, self.val_ds, batch_size=self.micro, device=self.device,
                                precision=self.cfg.train.precision, ctx=self.ctx, num_workers=self.num_workers,
-                               progress=self.options.progress and self.ctx.is_main, desc="validate")
+                               # A bar nested in the training bar is only readable on a terminal.
+                               progress=self.options.progress and self.ctx.is_main and sys.stderr.isatty(), desc="validate")
         if not self.ctx.is_main:
             return None
         result = evaluate_detections(self.val_ds, dets)
