@@ -24,7 +24,7 @@ import time
 from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any, Callable, Dict, List, Optional
 
 import torch
 from tqdm import tqdm
@@ -258,7 +258,8 @@ class Trainer:
 
         recompute_batchnorm_stats(self.model, batches, forward)
 
-    def validate(self, elapsed: float) -> Optional[ProtocolResult]:
+    def validate(self, elapsed: Callable[[], float]) -> Optional[ProtocolResult]:
+        """Recompute BN statistics, predict the val split (each rank its share), score it on rank 0; ``elapsed()`` is the run's time."""
         if self.val_ds is None:
             return None
         self.precise_bn()
@@ -274,11 +275,11 @@ class Trainer:
         improved = self.best is None or value > self.best["value"]
         if improved:
             self.best = {"metric": self.best_metric, "value": value, "step": self.step, "epoch": self.epoch}
-            state = self._state(False, elapsed)
+            state = self._state(False, elapsed())
             state["metrics"] = result.metrics
             ckpt.save_checkpoint(self.run_dir / "checkpoints" / "best.pt", state)
         self.logger.log({"kind": "val", "step": self.step, "epoch": self.epoch, "split": self.cfg.data.val_split,
-                         "headline": self.best_metric, "value": value, "metrics": result.metrics, "time_s": round(elapsed, 3)})
+                         "headline": self.best_metric, "value": value, "metrics": result.metrics, "time_s": round(elapsed(), 3)})
         tqdm.write(f"mvfan train: step {self.step}: {self.cfg.data.val_split} {self.best_metric} = {value:.2f} "
                    f"(best {self.best['value']:.2f} at step {self.best['step']})")
         return result
@@ -329,11 +330,11 @@ class Trainer:
                         self.step_in_epoch = 0
                         due = t.eval_every_epochs and self.epoch % t.eval_every_epochs == 0
                         if due and self.step < self.total_steps:
-                            final = self.validate(elapsed())
+                            final = self.validate(elapsed)
                             validated_at = self.step
                     self.save_last(elapsed())
                 if not interrupted and validated_at != self.step:
-                    final = self.validate(elapsed())
+                    final = self.validate(elapsed)
                 self.save_last(elapsed())
             finally:
                 bar.close()
