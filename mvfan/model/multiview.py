@@ -110,11 +110,13 @@ class MultiScaleResNet(nn.Module):
             self.up_norms.append(PointBatchNorm1d(out_channels, eps=_BN_EPS, momentum=_BN_MOMENTUM))
             previous, width = stride, channels
 
+    def uses_channels_last(self, device: torch.device) -> bool:
+        """Whether the stages run in channels_last layout on ``device`` (faster convs on CPU and GPU)."""
+        return device.type != "cpu" or min(self.stage_widths) >= _MIN_CHANNELS_LAST_CPU
+
     def stage_maps(self, canvas: Tensor) -> List[Tensor]:
         """(B, C_in, H, W) -> the stage outputs, stage s of shape (B, C_s, ceil(H / s), ceil(W / s))."""
-        x = canvas
-        if canvas.device.type != "cpu" or min(self.stage_widths) >= _MIN_CHANNELS_LAST_CPU:
-            x = canvas.contiguous(memory_format=torch.channels_last)  # faster convs on CPU and GPU
+        x = canvas.contiguous(memory_format=torch.channels_last) if self.uses_channels_last(canvas.device) else canvas
         maps = []
         for stage in self.stages:
             x = stage(x)  # (B, C_s, ceil(H / s), ceil(W / s))
