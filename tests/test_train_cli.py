@@ -158,3 +158,33 @@ def test_demo_runs_end_to_end_at_a_small_size(tmp_path, capsys):
     val_ids = _val_ids(out / "data")
     assert sorted(p.stem for p in (out / "detections").iterdir()) == sorted(val_ids)
     assert load_checkpoint(out / "run" / "checkpoints" / "last.pt")["step"] == 3
+
+
+def test_a_crash_during_validation_loses_no_training_and_resume_repeats_it(vod_sim, tmp_path, monkeypatch, capsys):
+    import mvfan.engine.trainer as trainer
+
+    common = ["--config", "vod_mvfan", "--data-root", str(vod_sim), *set_args(TINY + ["train.eval_every_epochs=1"]),
+              "--epochs", "2", "--no-progress"]  # 4 steps an epoch; validations after steps 4 and 8
+    reference, run = tmp_path / "reference", tmp_path / "crashed"
+    assert main(["train", *common, "--out", str(reference)]) == 0
+    real = trainer.evaluate_detections
+
+    def crash(*args, **kwargs):
+        raise RuntimeError("the disk caught fire")
+
+    monkeypatch.setattr(trainer, "evaluate_detections", crash)
+    with pytest.raises(RuntimeError, match="caught fire"):
+        main(["train", *common, "--out", str(run)])
+    state = load_checkpoint(run / "checkpoints" / "last.pt")
+    assert state["step"] == 4 and state["pending_validation"]  # the epoch's training is saved
+    monkeypatch.setattr(trainer, "evaluate_detections", real)
+    assert main(["train", "--resume", str(run), "--no-progress"]) == 0
+    capsys.readouterr()
+    vals = lambda r: [x["step"] for x in read_metrics(r / "metrics.jsonl") if x["kind"] == "val"]  # noqa: E731
+    assert vals(run) == vals(reference) == [4, 8]
+    assert sorted(p.name for p in (run / "eval").iterdir()) == ["step_000004.json", "step_000008.json"]
+    final, ref = load_checkpoint(run / "checkpoints" / "last.pt"), load_checkpoint(reference / "checkpoints" / "last.pt")
+    assert final["step"] == 8 and not final["pending_validation"]
+    for key, value in ref["model"].items():
+        if value.is_floating_point():  # same process, so no MKL reproducibility mode: equal up to rounding
+            assert torch.allclose(value, final["model"][key], atol=1e-5), key

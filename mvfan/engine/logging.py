@@ -52,21 +52,25 @@ def read_metrics(path: Path) -> list:
 class MetricsLogger:
     """Appends records on rank 0; every other rank gets a logger that does nothing."""
 
-    def __init__(self, run_dir: Path, *, enabled: bool = True, resume_step: Optional[int] = None) -> None:
+    def __init__(self, run_dir: Path, *, enabled: bool = True, resume_step: Optional[int] = None,
+                 drop_val_at: Optional[int] = None) -> None:
+        """``resume_step``: drop the records after it; ``drop_val_at``: also drop the validation
+        record of that step (the resumed run repeats a validation the interrupted one may have logged)."""
         self.enabled = enabled
         self.path = run_dir / "metrics.jsonl"
         self.writer = None
         if not enabled:
             return
         if resume_step is not None:
-            self._truncate_after(resume_step)
+            self._truncate_after(resume_step, drop_val_at)
         from torch.utils.tensorboard import SummaryWriter
 
         # purge_step drops events logged after the checkpoint by the interrupted run.
         self.writer = SummaryWriter(str(run_dir / "tensorboard"), purge_step=None if resume_step is None else resume_step + 1)
 
-    def _truncate_after(self, step: int) -> None:
-        kept = [r for r in read_metrics(self.path) if int(r.get("step", 0)) <= step]
+    def _truncate_after(self, step: int, drop_val_at: Optional[int] = None) -> None:
+        kept = [r for r in read_metrics(self.path) if int(r.get("step", 0)) <= step
+                and not (r.get("kind") == "val" and r.get("step") == drop_val_at)]
         tmp = self.path.with_name(self.path.name + ".tmp")
         tmp.write_text("".join(json.dumps(r) + "\n" for r in kept), encoding="utf-8")
         os.replace(tmp, self.path)

@@ -137,10 +137,12 @@ class Trainer:
         self.step = self.epoch = self.step_in_epoch = self.skipped_steps = 0
         self.best: Optional[Dict[str, Any]] = None
         self.elapsed_before = 0.0
+        self.pending_validation = False  # saved just before a validation that has not finished
         if resume_state is not None:
             self._restore(resume_state)
         self.ddp = self._wrap(model)
-        self.logger = MetricsLogger(run_dir, enabled=ctx.is_main, resume_step=self.step if resume_state is not None else None)
+        self.logger = MetricsLogger(run_dir, enabled=ctx.is_main, resume_step=self.step if resume_state is not None else None,
+                                    drop_val_at=self.step if self.pending_validation else None)
 
     # ------------------------------------------------------------------ state
 
@@ -170,6 +172,7 @@ class Trainer:
         self.skipped_steps = int(state.get("skipped_steps", 0))
         self.best = state.get("best")
         self.elapsed_before = float(state.get("elapsed_s", 0.0))
+        self.pending_validation = bool(state.get("pending_validation", False))
         ckpt.restore_rng(state.get("rng"))
 
     def _state(self, full: bool, elapsed: float) -> Dict[str, Any]:
@@ -177,6 +180,7 @@ class Trainer:
             "config": ckpt.config_state(self.cfg), "model": ckpt.model_state(self.model), "step": self.step,
             "epoch": self.epoch, "step_in_epoch": self.step_in_epoch, "total_steps": self.total_steps,
             "best": self.best, "elapsed_s": elapsed, "validate": self.options.validate,
+            "pending_validation": self.pending_validation,
         }
         if full:
             state.update(optimizer=self.optimizer.state_dict(), scheduler=self.scheduler.state_dict(),
@@ -290,24 +294,40 @@ class Trainer:
                    f"(best {self.best['value']:.2f} at step {self.best['step']})")
         return result
 
+    def checkpointed_validation(self, elapsed: Callable[[], float]) -> Optional[ProtocolResult]:
+        """Save, validate, save again: a crash or kill during validation loses no training, and
+        ``--resume`` runs the interrupted validation first (the saved state marks it pending)."""
+        if self.val_ds is None:
+            self.save_last(elapsed())
+            return None
+        self.pending_validation = True
+        self.save_last(elapsed())
+        result = self.validate(elapsed)
+        self.pending_validation = False
+        self.save_last(elapsed())
+        return result
+
     # ------------------------------------------------------------------ the loop
 
     def run(self) -> TrainSummary:
         t = self.cfg.train
-        if self.step >= self.total_steps:
+        if self.step >= self.total_steps and not self.pending_validation:
             if self.ctx.is_main:
                 print(f"mvfan train: {self.run_dir} finished all {self.total_steps} steps already; nothing to resume")
             return TrainSummary(self.run_dir, self.step, self.total_steps, self.best, None, self.elapsed_before, self.skipped_steps,
                                 is_main=self.ctx.is_main)
         start = time.perf_counter()
         elapsed = lambda: self.elapsed_before + time.perf_counter() - start  # noqa: E731
-        bar = tqdm(total=self.total_steps, initial=self.step, desc="train", unit="step", dynamic_ncols=True,
-                   disable=not (self.options.progress and self.ctx.is_main))
         final: Optional[ProtocolResult] = None
         validated_at = -1
+        bar = tqdm(total=self.total_steps, initial=self.step, desc="train", unit="step", dynamic_ncols=True,
+                   disable=not (self.options.progress and self.ctx.is_main))
         interrupted = False
         with StopFlag() as stop:
             try:
+                if self.pending_validation:  # the run stopped inside this validation: run it first
+                    final = self.checkpointed_validation(elapsed)
+                    validated_at = self.step
                 while self.step < self.total_steps and not interrupted:
                     loader = iter(self._loader(self.epoch, self.step_in_epoch))
                     n_micro = t.batch_size // self.ctx.world_size // self.micro
@@ -336,12 +356,14 @@ class Trainer:
                         self.step_in_epoch = 0
                         due = t.eval_every_epochs and self.epoch % t.eval_every_epochs == 0
                         if due and self.step < self.total_steps:
-                            final = self.validate(elapsed)
+                            final = self.checkpointed_validation(elapsed)
                             validated_at = self.step
+                            continue
                     self.save_last(elapsed())
                 if not interrupted and validated_at != self.step:
-                    final = self.validate(elapsed)
-                self.save_last(elapsed())
+                    final = self.checkpointed_validation(elapsed)
+                else:
+                    self.save_last(elapsed())
             finally:
                 bar.close()
                 self.logger.close()
