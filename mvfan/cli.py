@@ -236,7 +236,7 @@ def _reproducible_process(argv: Sequence[str]) -> None:
     from the environment when the process starts; setting them later has no effect, hence the
     restart. Set MKL_CBWR yourself (e.g. ``AUTO``) to opt out.
     """
-    if "MKL_CBWR" in os.environ:
+    if "MKL_CBWR" in os.environ or os.name != "posix":  # Windows' execv starts a new process and returns
         return
     os.environ["MKL_CBWR"] = "AUTO,STRICT"
     os.environ.setdefault("MKL_DYNAMIC", "FALSE")
