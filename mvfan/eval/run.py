@@ -70,30 +70,16 @@ def evaluate_prediction_dir(dataset: str, data_root: PathLike, pred_dir: PathLik
         warn: called with each note (default: print to stderr).
     """
     warn = warn or (lambda text: print(f"mvfan evaluate: {text}", file=sys.stderr))
-    if dataset == "vod":
-        if openpcdet_compat:
-            raise MvfanError("--openpcdet-compat applies to the Astyx protocol only")
-        vod = VodDataset(data_root, split)
-        predictions = read_kitti_dir(pred_dir, require_score=True)
-        for note in _check_frames(list(predictions), vod.frame_ids, pred_dir, split):
-            warn(note)
-        gt = vod_ground_truth(vod, list(predictions))
-        dt = {f: EvalBoxes.from_kitti(objs) for f, objs in predictions.items()}
-        return evaluate_vod(gt, dt)
-    if dataset != "astyx":
+    if dataset not in ("vod", "astyx"):
         raise MvfanError(f"unknown dataset {dataset!r}; expected vod or astyx")
-    astyx = AstyxDataset(data_root, split)
-    predictions = read_astyx_dir(pred_dir, require_score=True)
-    for note in _check_frames(list(predictions), astyx.frame_ids, pred_dir, split):
+    if dataset == "vod" and openpcdet_compat:
+        raise MvfanError("--openpcdet-compat applies to the Astyx protocol only")
+    ds = VodDataset(data_root, split) if dataset == "vod" else AstyxDataset(data_root, split)
+    read = read_kitti_dir if dataset == "vod" else read_astyx_dir
+    predictions = read(pred_dir, require_score=True)
+    for note in _check_frames(list(predictions), ds.frame_ids, pred_dir, split):
         warn(note)
-    calibs = {f: astyx.load_calib(f) for f in predictions} if openpcdet_compat else None
-    gt = astyx_ground_truth(astyx, list(predictions), calibs)
-    dt = {
-        f: astyx_eval_boxes([o.classname for o in objs], astyx_objects_to_boxes(objs), scores=[o.score for o in objs],
-                            calib=None if calibs is None else calibs[f])
-        for f, objs in predictions.items()
-    }
-    return evaluate_astyx(gt, dt, openpcdet_compat=openpcdet_compat)
+    return _score_records(ds, predictions, openpcdet_compat)
 
 
 def evaluate_detections(ds, detections: Sequence[Detections], openpcdet_compat: bool = False) -> ProtocolResult:
@@ -107,16 +93,25 @@ def evaluate_detections(ds, detections: Sequence[Detections], openpcdet_compat: 
     unknown = [f for f in by_frame if f not in set(ds.frame_ids)]
     if unknown:
         raise MvfanError(f"detections name {len(unknown)} frames that are not in the split, e.g. {', '.join(unknown[:3])}")
-    ids = list(by_frame)
+    if isinstance(ds, VodDataset):
+        records = {f: vod_detection_records(d, ds.load_calib(f)) for f, d in by_frame.items()}
+    else:
+        records = {f: astyx_detection_records(d) for f, d in by_frame.items()}
+    return _score_records(ds, records, openpcdet_compat)
+
+
+def _score_records(ds, records: Dict[str, list], openpcdet_compat: bool) -> ProtocolResult:
+    """Score detection records of frames of ``ds``: KITTI objects (VoD) or scored Astyx objects, as files hold them."""
+    ids = list(records)
     if isinstance(ds, VodDataset):
         if openpcdet_compat:
             raise MvfanError("--openpcdet-compat applies to the Astyx protocol only")
-        dt = {f: EvalBoxes.from_kitti(vod_detection_records(by_frame[f], ds.load_calib(f))) for f in ids}
+        dt = {f: EvalBoxes.from_kitti(objs) for f, objs in records.items()}
         return evaluate_vod(vod_ground_truth(ds, ids), dt)
     calibs = {f: ds.load_calib(f) for f in ids} if openpcdet_compat else None
-    dt = {}
-    for f in ids:
-        objs = astyx_detection_records(by_frame[f])
-        dt[f] = astyx_eval_boxes([o.classname for o in objs], astyx_objects_to_boxes(objs), scores=[o.score for o in objs],
-                                 calib=None if calibs is None else calibs[f])
+    dt = {
+        f: astyx_eval_boxes([o.classname for o in objs], astyx_objects_to_boxes(objs), scores=[o.score for o in objs],
+                            calib=None if calibs is None else calibs[f])
+        for f, objs in records.items()
+    }
     return evaluate_astyx(astyx_ground_truth(ds, ids, calibs), dt, openpcdet_compat=openpcdet_compat)
