@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from mvfan.config import load_config
+from mvfan.config import config_to_dict, load_config
 from mvfan.engine import checkpoint as ckpt
 from mvfan.engine.logging import MetricsLogger, read_metrics
 from mvfan.engine.precision import check_precision
@@ -144,14 +144,14 @@ def test_load_model_rebuilds_the_model_from_the_checkpoint_alone(tmp_path):
     cfg = load_config("vod_mvfan", TINY)
     torch.manual_seed(0)
     model = build_model(cfg)
-    path = ckpt.save_checkpoint(tmp_path / "m.pt", {"config": ckpt.config_state(cfg), "model": ckpt.model_state(model)})
+    path = ckpt.save_checkpoint(tmp_path / "m.pt", {"config": config_to_dict(cfg), "model": ckpt.model_state(model)})
     rebuilt, cfg2, _ = ckpt.load_model(path)
     assert cfg2 == cfg and not rebuilt.training
     for (k, a), (_, b) in zip(model.state_dict().items(), rebuilt.state_dict().items()):
         assert torch.equal(a, b), k
     wrong = dict(ckpt.model_state(model))
     wrong.pop(next(iter(wrong)))
-    bad = ckpt.save_checkpoint(tmp_path / "bad.pt", {"config": ckpt.config_state(cfg), "model": wrong})
+    bad = ckpt.save_checkpoint(tmp_path / "bad.pt", {"config": config_to_dict(cfg), "model": wrong})
     with pytest.raises(ckpt.CheckpointError, match="do not fit the model of its stored config"):
         ckpt.load_model(bad)
 

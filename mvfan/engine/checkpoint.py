@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from mvfan import __version__
-from mvfan.config import Config, config_from_dict, config_to_dict
+from mvfan.config import Config, config_from_dict
 from mvfan.errors import MvfanError, PathLike
 
 __all__ = ["CheckpointError", "capture_rng", "load_checkpoint", "load_model", "restore_rng", "save_checkpoint"]
@@ -143,10 +143,6 @@ def model_state(model: torch.nn.Module) -> Dict[str, torch.Tensor]:
     """The state dict of a model, unwrapped from DistributedDataParallel, on the CPU."""
     inner = getattr(model, "module", model)
     return {k: v.detach().to("cpu") for k, v in inner.state_dict().items()}
-
-
-def config_state(cfg: Config) -> Dict[str, Any]:
-    return config_to_dict(cfg)
 
 
 # --------------------------------------------------------------------------- RNG states

@@ -29,7 +29,7 @@ from typing import Any, Callable, Dict, List, Optional
 import torch
 from tqdm import tqdm
 
-from mvfan.config import Config, dump_config
+from mvfan.config import Config, config_to_dict, dump_config
 from mvfan.data.build import build_dataset
 from mvfan.data.collate import collate
 from mvfan.engine import checkpoint as ckpt
@@ -177,7 +177,7 @@ class Trainer:
 
     def _state(self, full: bool, elapsed: float) -> Dict[str, Any]:
         state: Dict[str, Any] = {
-            "config": ckpt.config_state(self.cfg), "model": ckpt.model_state(self.model), "step": self.step,
+            "config": config_to_dict(self.cfg), "model": ckpt.model_state(self.model), "step": self.step,
             "epoch": self.epoch, "step_in_epoch": self.step_in_epoch, "total_steps": self.total_steps,
             "best": self.best, "elapsed_s": elapsed, "validate": self.options.validate,
             "pending_validation": self.pending_validation,
