@@ -99,7 +99,8 @@ def run_demo(opts: DemoOptions) -> Path:
 
     t3 = time.perf_counter()
     figures = render_figures(model, cfg, val, pick_frames(val, [], opts.num_figures), out / "figures", device=device,
-                             precision=cfg.train.precision, score_threshold=opts.score_threshold)
+                             precision=cfg.train.precision, score_threshold=opts.score_threshold,
+                             detections={d.frame_id: d for d in dets})
     timings["figures"] = time.perf_counter() - t3
     timings["total"] = time.perf_counter() - t0
 

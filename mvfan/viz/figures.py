@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import List
+from typing import List, Mapping, Optional
 
 from mvfan.data.collate import collate
 from mvfan.engine.inference import predict_batch
 from mvfan.errors import MvfanError
+from mvfan.structures import Detections
 from mvfan.viz.bev import render_frame
 
 __all__ = ["pick_frames", "render_figures"]
@@ -28,13 +29,16 @@ def pick_frames(dataset, wanted: List[str], count: int) -> List[int]:
 
 
 def render_figures(model, cfg, dataset, indices: List[int], out: Path, *, device, precision: str,
-                   score_threshold: float) -> List[Path]:
-    """One BEV PNG per frame with the model's detections."""
+                   score_threshold: float, detections: Optional[Mapping[str, Detections]] = None) -> List[Path]:
+    """One BEV PNG per frame with the model's detections (``detections`` by frame id when already predicted)."""
     model.eval()
     paths = []
     for i in indices:
         frame = dataset[i]
-        det = predict_batch(model, collate([frame]), device, precision)[0]
+        if detections is not None and frame.frame_id in detections:
+            det = detections[frame.frame_id]
+        else:
+            det = predict_batch(model, collate([frame]), device, precision)[0]
         paths.append(render_frame(out / f"{frame.frame_id}.png", frame, det, point_range_m=cfg.data.point_range_m,
                                   score_threshold=score_threshold,
                                   title=f"{cfg.data.dataset} frame {frame.frame_id}: ground truth and predictions (score >= {score_threshold:g})"))
