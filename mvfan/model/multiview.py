@@ -109,6 +109,7 @@ class MultiScaleResNet(nn.Module):
             self.ups.append(nn.ConvTranspose2d(channels, out_channels, kernel_size=stride, stride=stride, bias=False))
             self.up_norms.append(PointBatchNorm1d(out_channels, eps=_BN_EPS, momentum=_BN_MOMENTUM))
             previous, width = stride, channels
+        self.crop_in_eval = True
 
     def uses_channels_last(self, device: torch.device) -> bool:
         """Whether the stages run in channels_last layout on ``device`` (faster convs on CPU and GPU)."""
@@ -123,14 +124,62 @@ class MultiScaleResNet(nn.Module):
             maps.append(x)
         return maps
 
+    def crop_halo(self) -> int:
+        """Canvas pixels around a pixel that the stages' outputs there depend on, rounded up to the largest stride.
+
+        Each 3x3 conv reaches one pixel of its input, i.e. ``stride_in`` canvas pixels; a stage at
+        cumulative stride s also maps a pixel to the s x s cell above it (up to s - 1 more).
+        """
+        reach, previous = 0, 1
+        for stride in self.strides:
+            reach += previous + stride  # conv1 at the stage's input stride, conv2 at its output stride
+            previous = stride
+        reach += self.strides[-1]
+        step = self.strides[-1]
+        return -(-reach // step) * step
+
+    def pillar_stage_features(self, canvas: Tensor, pillars: Pillars) -> List[Tensor]:
+        """Every stage's map at the pixel above each pillar: a list of (P, C_s).
+
+        In evaluation each frame runs the stages on the bounding box of its pillars only, widened by
+        :meth:`crop_halo` and aligned to the largest stride (BatchNorm then uses its running
+        statistics, a per-pixel map, so a crop whose halo covers the receptive field gives the
+        dense result at the pillars). A radar frame's pillars fill about half of either canvas, so
+        this halves the work. While training the BatchNorm statistics span the whole canvas, so
+        the stages run dense; ``crop_in_eval = False`` does that in evaluation too.
+        """
+        rc = pillars.pillar_rc  # (P, 2)
+        if self.training or not self.crop_in_eval:
+            maps = self.stage_maps(canvas)
+            return [x[pillars.pillar_batch, :, rc[:, 0] // s, rc[:, 1] // s] for x, s in zip(maps, self.strides)]
+        height, width = canvas.shape[-2:]
+        step, halo = self.strides[-1], self.crop_halo()
+        counts = torch.bincount(pillars.pillar_batch, minlength=canvas.shape[0]).tolist()
+        feats: List[List[Tensor]] = [[] for _ in self.strides]
+        start = 0
+        for b, n in enumerate(counts):
+            if n == 0:
+                continue
+            mine = rc[start : start + n]  # (n, 2) the pillars of frame b (pillars are sorted by frame)
+            start += n
+            lo, hi = mine.min(dim=0).values.tolist(), mine.max(dim=0).values.tolist()
+            r0, c0 = max(0, (lo[0] - halo) // step * step), max(0, (lo[1] - halo) // step * step)
+            r1, c1 = min(height, hi[0] + 1 + halo), min(width, hi[1] + 1 + halo)
+            maps = self.stage_maps(canvas[b : b + 1, :, r0:r1, c0:c1])  # r0, c0 are multiples of every stride
+            for out, x, s in zip(feats, maps, self.strides):
+                out.append(x[0, :, (mine[:, 0] - r0) // s, (mine[:, 1] - c0) // s].transpose(0, 1))  # (n, C_s)
+        if start == 0:
+            return [canvas.new_zeros((0, w)) for w in self.stage_widths[1:]]
+        return [torch.cat(f, dim=0) for f in feats]
+
     def at_pillars(self, canvas: Tensor, pillars: Pillars) -> Tensor:
         """(B, C_in, H, W) canvas -> (P, out_channels) summed multi-scale features at the pillars' pixels."""
         if tuple(canvas.shape[-2:]) != tuple(pillars.canvas_hw) or canvas.shape[0] != pillars.batch_size:
             raise ValueError(f"canvas {tuple(canvas.shape)} does not match the pillars' ({pillars.batch_size}, C, {pillars.canvas_hw})")
         rc = pillars.pillar_rc  # (P, 2) canvas row, column
         out = None
-        for x, up, norm, s in zip(self.stage_maps(canvas), self.ups, self.up_norms, self.strides):
-            feat = x[pillars.pillar_batch, :, rc[:, 0] // s, rc[:, 1] // s]  # (P, C_s) the stage pixel above
+        for feat, up, norm, s in zip(self.pillar_stage_features(canvas, pillars), self.ups, self.up_norms, self.strides):
+            # feat: (P, C_s) the stage pixel above each pillar
             weight = up.weight.flatten(2).to(feat.dtype)  # (C_s, out, s * s)
             sub = ((rc[:, 0] % s) * s + rc[:, 1] % s)  # (P,) position inside the s x s output patch
             every = (feat @ weight.flatten(1)).view(-1, weight.shape[1], s * s)  # (P, out, s * s)
