@@ -3,9 +3,11 @@
 Per frame, as OpenPCDet's single-head multi-class anchor head:
 
 1. sigmoid scores; each anchor keeps its best class and that class's score;
-2. boxes decoded from the residuals; the direction classifier picks the half turn
-   (:func:`mvfan.model.box_coder.apply_direction`); yaw wrapped to (-pi, pi];
-3. anchors scoring below ``score_threshold`` (or decoding to a non-finite box) are dropped;
+2. anchors scoring below ``score_threshold`` are dropped (before decoding: decoding is per anchor,
+   so only the few kept anchors of the ~150k are decoded);
+3. boxes decoded from the residuals; the direction classifier picks the half turn
+   (:func:`mvfan.model.box_coder.apply_direction`); yaw wrapped to (-pi, pi]; a box that decodes
+   to a non-finite value is dropped;
 4. **class-aware NMS**: per class, the top ``nms_pre_max`` boxes by score go through rotated BEV
    NMS at ``nms_iou_threshold`` (a car never suppresses a pedestrian it overlaps; VoD's 0.01
    threshold would otherwise wipe out pedestrians next to cars and cyclists on parked bikes);
@@ -40,7 +42,9 @@ def _empty(frame_id: str, classes: Sequence[str], device: torch.device) -> Detec
 
 def _frame_detections(
     cls_logits: Tensor,
-    boxes: Tensor,
+    deltas: Tensor,
+    dir_logits: Tensor,
+    anchors: Tensor,
     frame_id: str,
     classes: Sequence[str],
     *,
@@ -48,19 +52,30 @@ def _frame_detections(
     nms_iou_threshold: float,
     max_detections: int,
     nms_pre_max: int,
+    dir_offset: float,
+    dir_limit_offset: float,
+    box_coder: ResidualCoder,
 ) -> Detections:
-    """Threshold + class-aware NMS of one frame.
+    """Threshold, decoding of the kept anchors, class-aware NMS of one frame.
 
     Args:
-        cls_logits: (A, C) logits.
-        boxes: (A, 7) float32 decoded boxes, yaw wrapped.
+        cls_logits: (A, C), deltas: (A, 7), dir_logits: (A, D) float32 head outputs.
+        anchors: (A, 7) float32 anchors.
     """
-    scores, labels = torch.sigmoid(cls_logits.float()).max(dim=1)  # (A,), (A,)
-    keep = (scores >= score_threshold) & torch.isfinite(boxes).all(dim=1) & torch.isfinite(scores)  # (A,)
-    idx = torch.nonzero(keep).reshape(-1)  # (N,)
+    scores, labels = torch.sigmoid(cls_logits).max(dim=1)  # (A,), (A,)
+    idx = torch.nonzero((scores >= score_threshold) & torch.isfinite(scores)).reshape(-1)  # (N,)
+    # Decoding is per anchor, so decoding the kept anchors only gives the same boxes.
+    boxes = box_coder.decode(deltas[idx], anchors[idx])  # (N, 7)
+    yaw = apply_direction(boxes[:, 6], dir_logits[idx].argmax(dim=-1), num_bins=dir_logits.shape[-1],
+                          dir_offset=dir_offset, dir_limit_offset=dir_limit_offset)  # (N,)
+    boxes = torch.cat([boxes[:, :6], wrap_angle(yaw).unsqueeze(-1)], dim=-1)  # (N, 7)
+    finite = torch.isfinite(boxes).all(dim=1)  # (N,)
+    if not bool(finite.all()):
+        idx, boxes = idx[finite], boxes[finite]
+    scores, labels = scores[idx], labels[idx]  # (N,)
     kept: List[Tensor] = []
-    for c in torch.unique(labels[idx]).tolist():
-        cand = idx[labels[idx] == c]  # (N_c,)
+    for c in torch.unique(labels).tolist():
+        cand = torch.nonzero(labels == c).reshape(-1)  # (N_c,) positions among the kept anchors
         if cand.numel() > nms_pre_max:
             cand = cand[torch.topk(scores[cand], nms_pre_max).indices]
         survivors = rotated_nms(boxes[cand][:, BEV_COLUMNS], scores[cand], nms_iou_threshold, max_detections)
@@ -118,13 +133,9 @@ def decode_detections(
             f"decode_detections: head output {b} frames x {a} anchors x {c} classes, but {len(frame_ids)} frame ids, "
             f"{anchors.shape[0]} anchors and {len(classes)} classes {tuple(classes)}"
         )
-    boxes = box_coder.decode(deltas, anchors.detach().float().to(deltas.device))  # (B, A, 7)
-    dir_bin = dir_logits.argmax(dim=-1)  # (B, A)
-    yaw = apply_direction(
-        boxes[..., 6], dir_bin, num_bins=dir_logits.shape[-1], dir_offset=dir_offset, dir_limit_offset=dir_limit_offset
-    )  # (B, A)
-    boxes = torch.cat([boxes[..., :6], wrap_angle(yaw).unsqueeze(-1)], dim=-1)  # (B, A, 7)
+    anchors = anchors.detach().float().to(deltas.device)  # (A, 7)
     settings = dict(
-        score_threshold=score_threshold, nms_iou_threshold=nms_iou_threshold, max_detections=max_detections, nms_pre_max=nms_pre_max
+        score_threshold=score_threshold, nms_iou_threshold=nms_iou_threshold, max_detections=max_detections, nms_pre_max=nms_pre_max,
+        dir_offset=dir_offset, dir_limit_offset=dir_limit_offset, box_coder=box_coder,
     )
-    return [_frame_detections(cls_logits[i], boxes[i], frame_ids[i], classes, **settings) for i in range(b)]
+    return [_frame_detections(cls_logits[i], deltas[i], dir_logits[i], anchors, frame_ids[i], classes, **settings) for i in range(b)]
