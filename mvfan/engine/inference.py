@@ -15,6 +15,7 @@ from mvfan.engine.distributed import DistContext, all_gather_objects
 from mvfan.engine.precision import autocast
 from mvfan.errors import PathLike
 from mvfan.eval.detection_files import write_astyx_detections, write_vod_detections
+from mvfan.model.optimize import optimize_for_inference
 from mvfan.structures import Batch, Detections
 
 __all__ = ["predict_dataset", "write_detection_files"]
@@ -37,8 +38,11 @@ def predict_batch(model: torch.nn.Module, batch: Batch, device: torch.device, pr
 @torch.no_grad()
 def predict_dataset(model: torch.nn.Module, dataset: RadarDataset, *, batch_size: int = 8, device: torch.device,
                     precision: str = "fp32", ctx: Optional[DistContext] = None, num_workers: int = 0,
-                    progress: bool = False, desc: str = "predict") -> List[Detections]:
+                    progress: bool = False, desc: str = "predict", optimize: bool = True) -> List[Detections]:
     """Detections of every frame of ``dataset``, in its order (empty frames give empty Detections).
+
+    With ``optimize`` (the default) an inference copy of the model runs
+    (:func:`mvfan.model.optimize.optimize_for_inference`: equal outputs within rounding, faster).
 
     With several ranks each runs its share (frames ``rank::world_size``) and every rank gets the
     whole list back. The model's training flag is restored afterwards.
@@ -48,11 +52,14 @@ def predict_dataset(model: torch.nn.Module, dataset: RadarDataset, *, batch_size
     indices = list(range(rank, len(dataset), world))
     was_training = inner.training
     inner.eval()
+    # The optimised copy (folded BatchNorm, channels_last, stored bf16 weights) for fp32 and bf16;
+    # fp16 (CUDA) runs the model itself under autocast.
+    net = optimize_for_inference(inner, precision, device=device) if optimize and precision in ("fp32", "bf16") else inner
     mine: List[Detections] = []
     try:
         loader = _batches(dataset, indices, batch_size, num_workers)
         for batch in tqdm(loader, desc=desc, unit="batch", disable=not progress, leave=False, dynamic_ncols=True):
-            mine.extend(predict_batch(inner, batch, device, precision))
+            mine.extend(predict_batch(net, batch, device, precision))
     finally:
         inner.train(was_training)
     if world == 1:

@@ -94,6 +94,9 @@ class BevBackbone(nn.Module):
         self.extra_channels = int(extra_channels)
         self._out_stride = int(out_strides[0])
         self._out_channels = int(sum(num_upsample_filters))
+        # Run the convolutions in the channels_last layout (set by optimize_for_inference, which
+        # also stores the weights that way; faster with oneDNN and cuDNN).
+        self.channels_last = False
 
         self.blocks = nn.ModuleList()
         self.deblocks = nn.ModuleList()
@@ -147,6 +150,9 @@ class BevBackbone(nn.Module):
             dtype (e.g. (B, 384, 160, 160) for a 320 x 320 canvas).
         """
         self._check_inputs(canvas, radar_map)
+        if self.channels_last:
+            canvas = canvas.contiguous(memory_format=torch.channels_last)
+            radar_map = None if radar_map is None else radar_map.contiguous(memory_format=torch.channels_last)
         x = canvas
         ups: List[Tensor] = []
         target_hw = None
