@@ -29,6 +29,7 @@ subcommands:
   predict    write a split's detection files with a checkpoint (for the official devkits)
   visualize  draw bird's-eye-view PNGs of ground truth and a checkpoint's detections
   demo       simulate a small VoD dataset, train MVFAN, evaluate and draw it, in minutes on a CPU
+  bench      inference latency per frame of PointPillars and MVFAN (median, p90, stages, memory)
   perturb    write a detection folder from a split's ground truth with noise, misses and false positives
 
 Run `mvfan SUBCOMMAND --help` for the options of each.
@@ -220,6 +221,9 @@ def build_parser() -> argparse.ArgumentParser:
     register(sub)
     _add_evaluate(sub)
     _add_perturb(sub)
+    from mvfan import cli_bench
+
+    cli_bench.register(sub)
     return parser
 
 

@@ -286,6 +286,24 @@ def test_fps_matches_bruteforce(ratio):
     assert num_samples(10, 0.3) == 3 and num_samples(0, 0.5) == 0 and num_samples(1, 0.5) == 1
 
 
+@pytest.mark.parametrize("integer", [True, False])
+def test_fps_cpu_numpy_loop_equals_the_padded_torch_loop(integer):
+    """The CPU path (NumPy, a frame at a time) and the other devices' path (torch, padded) agree exactly."""
+    from mvfan.ops.sampling import _fps_padded
+    from mvfan.ops.scatter import batch_index_from_offsets
+
+    xyz, offsets = packed(integer=integer)
+    for ratio in (0.5, 0.25, 1.0):
+        idx, new = farthest_point_sample(xyz, offsets, ratio)
+        counts = (offsets[1:] - offsets[:-1]).tolist()
+        keep = torch.tensor([num_samples(n, ratio) for n in counts])
+        batch = batch_index_from_offsets(offsets, xyz.shape[0])
+        local = torch.arange(xyz.shape[0]) - offsets[batch]
+        selected = _fps_padded(xyz, batch * max(counts) + local, len(counts), max(counts), int(keep.max()))
+        taken = torch.arange(int(keep.max()))[None, :] < keep[:, None]
+        assert idx.tolist() == (selected + offsets[:-1, None])[taken].tolist()
+
+
 def test_fps_empty_batch():
     idx, off = farthest_point_sample(torch.zeros(0, 3), torch.tensor([0, 0, 0]))
     assert idx.numel() == 0 and off.tolist() == [0, 0, 0]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from typing import Tuple
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -25,8 +26,9 @@ def farthest_point_sample(xyz: Tensor, offsets: Tensor, ratio: float = 0.5) -> T
 
     Frame b keeps ``num_samples(n_b, ratio)`` points (0 for an empty frame). Each frame starts
     at its first point, then repeatedly takes the point with the largest squared Euclidean
-    distance to the points taken so far (ties: the lowest index). Deterministic. The frames are
-    padded to (B, n_max) and advanced together, one step per sample of the largest frame.
+    distance to the points taken so far (ties: the lowest index). Deterministic. On the CPU each
+    frame runs a NumPy loop; on other devices the frames are padded to (B, n_max) and advanced
+    together, one step per sample of the largest frame. Both give the same indices.
 
     Args:
         xyz: (N, 3) float positions of the packed batch.
@@ -53,12 +55,45 @@ def farthest_point_sample(xyz: Tensor, offsets: Tensor, ratio: float = 0.5) -> T
     if m_max == 0:
         return torch.zeros(0, dtype=torch.int64, device=device), new_offsets
 
+    if device.type == "cpu":
+        # On the CPU a NumPy loop per frame: the same arithmetic with a fraction of torch's per-op overhead.
+        work = np.float64 if xyz.dtype == torch.float64 else np.float32
+        points = xyz.detach().to(torch.float64 if work is np.float64 else torch.float32).numpy()
+        starts = offsets.tolist()
+        parts = [_fps_numpy(points[starts[b] : starts[b + 1]], keep_list[b]) + starts[b] for b in range(batch_size) if keep_list[b]]
+        return torch.from_numpy(np.concatenate(parts)), new_offsets
     with torch.no_grad():
         local = torch.arange(xyz.shape[0], device=device) - offsets[batch]  # (N,) row within its frame
         selected = _fps_padded(xyz, batch * n_max + local, batch_size, n_max, m_max)  # (B, m_max)
         taken = torch.arange(m_max, device=device)[None, :] < keep[:, None]  # (B, m_max)
         index = (selected + offsets[:-1, None])[taken]  # (M,) frame by frame, selection order
     return index, new_offsets
+
+
+def _fps_numpy(points: np.ndarray, m: int) -> np.ndarray:
+    """(m,) int64 local FPS indices of one frame's (n, 3) points; the rules of :func:`_fps_padded`."""
+    x, y, z = (np.ascontiguousarray(points[:, i]) for i in range(3))
+    min_dist = np.full(points.shape[0], np.inf, dtype=points.dtype)  # (n,)
+    d, t = np.empty_like(min_dist), np.empty_like(min_dist)
+    selected = np.empty(m, dtype=np.int64)
+    current = 0
+    for step in range(m):
+        selected[step] = current
+        min_dist[current] = -1.0  # taken: below every distance
+        if step + 1 == m:
+            break
+        # (x - cx)^2 + (y - cy)^2 + (z - cz)^2, summed left to right as the torch path does
+        np.subtract(x, x[current], out=d)
+        np.multiply(d, d, out=d)
+        np.subtract(y, y[current], out=t)
+        np.multiply(t, t, out=t)
+        np.add(d, t, out=d)
+        np.subtract(z, z[current], out=t)
+        np.multiply(t, t, out=t)
+        np.add(d, t, out=d)
+        np.minimum(min_dist, d, out=min_dist)
+        current = int(np.argmax(min_dist))  # first maximum = lowest index
+    return selected
 
 
 def _fps_padded(xyz: Tensor, flat_row: Tensor, batch_size: int, n_max: int, m_max: int) -> Tensor:
@@ -90,7 +125,9 @@ def _fps_padded(xyz: Tensor, flat_row: Tensor, batch_size: int, n_max: int, m_ma
             break
         centre = padded.index_select(0, current + frame_base)  # (B, 3)
         torch.sub(by_axis, centre[:, :, None], out=diff)  # (B, 3, n_max)
-        torch.sum(diff.square_(), dim=1, out=dist)  # (B, n_max) squared distances
+        diff.square_()
+        torch.add(diff[:, 0], diff[:, 1], out=dist)  # (B, n_max) squared distances, summed x + y + z
+        dist.add_(diff[:, 2])
         torch.minimum(min_dist, dist, out=min_dist)  # taken points stay at -1, padding at -inf
         current = torch.argmax(min_dist, dim=1)  # (B,) first maximum = lowest index
     return torch.stack(steps, dim=1)  # (B, m_max)

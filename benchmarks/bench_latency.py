@@ -1,0 +1,64 @@
+"""Inference latency per frame (the speed issue): `mvfan bench` over every input, model and
+precision, then the scaling run, printed as the Markdown tables of benchmarks/RESULTS.md.
+
+    python benchmarks/bench_latency.py [--frames 30] [--warmup 5] [--reference] [--json-out FILE]
+
+Each configuration runs in a fresh process (see mvfan/bench.py); the MVFAN / PointPillars ratios
+come from the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import torch
+
+from mvfan.bench import BenchOptions, format_results, ratios, run_bench
+
+
+def markdown(results, scaling) -> str:
+    lines = ["| input | model | precision | points | median ms | p90 ms | FPS | peak MB | stages (median ms) |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for name, models in results.items():
+        for model, precisions in models.items():
+            for precision, f in precisions.items():
+                stages = ", ".join(f"{k} {v:.1f}" for k, v in f["stages_ms"].items())
+                lines.append(f"| {name} | {model} | {precision} | {f['points_mean']:.0f} | {f['median_ms']:.1f} | {f['p90_ms']:.1f} | "
+                             f"{1e3 / f['median_ms']:.1f} | {f['peak_mem_mb']:.0f} | {stages} |")
+    lines += ["", "MVFAN / PointPillars median latency, same run: " + "; ".join(
+        f"{n} {p}: {v:.2f}x" for n, per in ratios(results).items() for p, v in per.items())]
+    lines += ["", "| points | model | precision | median ms | peak MB | positional_map ms | radar_backbone ms |", "|---|---|---|---|---|---|---|"]
+    for n, models in scaling["scaling"].items():
+        for model, precisions in models.items():
+            for precision, f in precisions.items():
+                st = f["stages_ms"]
+                lines.append(f"| {n} | {model} | {precision} | {f['median_ms']:.1f} | {f['peak_mem_mb']:.0f} | "
+                             f"{st.get('positional_map', 0):.1f} | {st.get('radar_backbone', 0):.1f} |")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=30)
+    ap.add_argument("--warmup", type=int, default=5)
+    ap.add_argument("--scaling-frames", type=int, default=3)
+    ap.add_argument("--reference", action="store_true", help="time the plain model instead of the optimised path")
+    ap.add_argument("--json-out", help="also write all figures to this JSON file")
+    args = ap.parse_args()
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads", flush=True)
+    results = run_bench(BenchOptions(frames=args.frames, warmup=args.warmup, reference=args.reference))
+    print(format_results(results), flush=True)
+    scaling = run_bench(BenchOptions(frames=args.scaling_frames, warmup=1, reference=args.reference, scaling=True))
+    print(format_results(scaling), flush=True)
+    print()
+    print(markdown(results, scaling))
+    if args.json_out:
+        with open(args.json_out, "w") as f:
+            json.dump({"latency": results, **scaling}, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,354 @@
+"""`mvfan bench`: end-to-end latency per frame of PointPillars and MVFAN, with a per-stage breakdown.
+
+For every selected input (``vod_1scan``, ``vod_5scan``, ``astyx``), model (``pointpillars``,
+``mvfan``) and precision (``fp32``, ``bf16``) one fresh worker process builds the model of the
+built-in config (``vod_pointpillars`` / ``vod_mvfan``, 5 accumulated scans for ``vod_5scan``;
+``astyx_pointpillars`` / ``astyx_mvfan``), then runs batch-1 inference frame by frame:
+
+* ``preprocess``: reading the frame from disk, the dataset's filters and range crop, collation;
+* the network, split into its stages by forward hooks (``bev_view``, ``cyl_view``,
+  ``positional_map``, ``radar_backbone``, ``bev_backbone``, ``head``; ``other`` is the rest:
+  normalisation, scattering to the canvas, anchors);
+* ``decode``: score threshold, box decoding and per-class rotated NMS.
+
+End-to-end latency is the sum; median and p90 are taken over the timed frames after warm-up.
+Peak memory is the worker's peak resident set (the whole process: Python, torch, data, model) on
+the CPU, or the peak allocated device memory on CUDA. A process per configuration keeps each
+figure its own. VoD inputs are simulated; Astyx inputs are the real frames when ``--astyx-root``
+holds the release, else simulated. Weights are random (seeded): latency does not depend on them,
+except that NMS gets fewer boxes than a trained model gives (``decode_full_ms``, decoding with
+every anchor above a zero threshold, bounds that cost).
+
+``--scaling`` instead times Astyx-like frames of a fixed number of points (default 250, 1k, 2k,
+5k, 10k; drawn from the Astyx frames' in-range points with 5 cm jitter), to check that the
+N x N maps of the Positional Map and the Radar Assisted Blocks stay bounded.
+
+By default the optimised inference path runs (:func:`mvfan.model.optimize.optimize_for_inference`,
+what ``mvfan predict`` and ``mvfan evaluate`` use); ``--reference`` times the plain model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence
+
+from mvfan.errors import MvfanError
+
+INPUTS = ("vod_1scan", "vod_5scan", "astyx")
+MODELS = ("pointpillars", "mvfan")
+PRECISIONS = ("fp32", "bf16")
+STAGES = ("preprocess", "bev_view", "cyl_view", "positional_map", "radar_backbone", "bev_backbone", "head", "other", "decode")
+_HOOKED = {"bev_view": "bev_view", "cyl_view": "cyl_view", "pos_map": "positional_map", "radar_backbone": "radar_backbone",
+           "backbone": "bev_backbone", "head": "head"}
+SCALING_POINTS = (250, 1000, 2000, 5000, 10000)
+
+
+def config_name(input_name: str, model: str) -> str:
+    return f"{'astyx' if input_name == 'astyx' else 'vod'}_{model}"
+
+
+def _split_names(text: str, allowed: Sequence[str], what: str) -> List[str]:
+    names = [t.strip() for t in text.split(",") if t.strip()]
+    bad = [n for n in names if n not in allowed]
+    if not names or bad:
+        raise MvfanError(f"--{what}: expected a comma-separated subset of {', '.join(allowed)}, got {text!r}")
+    return names
+
+
+def find_astyx_root(given: Optional[str]) -> Optional[Path]:
+    """The real Astyx release: ``given``, else ``../shared/datasets/astyx_hires2019`` beside the repository or cwd."""
+    candidates = [Path(given)] if given else [
+        Path.cwd().parent / "shared" / "datasets" / "astyx_hires2019",
+        Path(__file__).resolve().parents[2] / "shared" / "datasets" / "astyx_hires2019",
+    ]
+    for c in candidates:
+        if (c / "radar_6455").is_dir():
+            return c
+    if given:
+        raise MvfanError(f"--astyx-root {given}: no Astyx release there (expected a radar_6455/ folder)")
+    return None
+
+
+# ---------------------------------------------------------------------------------------- worker
+
+
+class _StageTimer:
+    """Forward pre/post hooks that add each stage's wall time (ms) to ``self.ms``."""
+
+    def __init__(self, model, device) -> None:
+        import torch
+
+        self.ms: Dict[str, float] = {}
+        self.sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+        for attr, stage in _HOOKED.items():
+            module = getattr(model, attr, None)
+            if module is not None:
+                self._hook(module, stage)
+
+    def _hook(self, module, stage: str) -> None:
+        start: Dict[str, float] = {}
+
+        def pre(_m, _i):
+            self.sync()
+            start["t"] = time.perf_counter()
+
+        def post(_m, _i, _o):
+            self.sync()
+            self.ms[stage] = self.ms.get(stage, 0.0) + (time.perf_counter() - start["t"]) * 1e3
+
+        module.register_forward_pre_hook(pre)
+        module.register_forward_hook(post)
+
+
+def _peak_memory_mb(device) -> Optional[float]:
+    import torch
+
+    if device.type == "cuda":
+        return torch.cuda.max_memory_allocated(device) / 2**20
+    try:
+        import resource
+    except ImportError:  # Windows
+        return None
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 2**20 if sys.platform == "darwin" else peak / 1024  # bytes on macOS, KiB on Linux
+
+
+def _scaled_frames(dataset, counts: Sequence[int], seed: int = 0):
+    """One frame per count, of exactly that many in-range points drawn from the dataset's frames."""
+    import numpy as np
+    import torch
+
+    first = dataset[0]
+    pool = torch.cat([dataset[i].points for i in range(len(dataset))])  # (M, C) in-range points
+    if pool.shape[0] == 0:
+        raise MvfanError("bench --scaling: the Astyx frames hold no point inside the detection range")
+    rng = np.random.default_rng(seed)
+    frames = []
+    for n in counts:
+        pick = torch.from_numpy(rng.integers(0, pool.shape[0], size=n))
+        pts = pool[pick].clone()
+        pts[:, :3] += torch.from_numpy(rng.normal(0.0, 0.05, size=(n, 3))).to(pts.dtype)
+        frames.append(dataclasses.replace(first, frame_id=f"scaling_{n}", points=pts))
+    return frames
+
+
+def run_worker(job: Dict[str, Any]) -> Dict[str, Any]:
+    """Time one (input, model, precision) configuration in this process; returns the figures."""
+    import torch
+
+    from mvfan.config import load_config
+    from mvfan.data.build import build_dataset
+    from mvfan.data.collate import collate
+    from mvfan.engine.precision import autocast
+    from mvfan.model import build_model
+    from mvfan.model.optimize import optimize_for_inference
+
+    if job.get("threads"):
+        torch.set_num_threads(int(job["threads"]))
+    device = torch.device(job["device"])
+    overrides = ["data.num_scans=5"] if job["input"] == "vod_5scan" else []
+    cfg = load_config(config_name(job["input"], job["model"]), overrides)
+    dataset = build_dataset(cfg, job["split"], train=False, root=job["root"])
+    if len(dataset) == 0:
+        raise MvfanError(f"bench: split {job['split']} of {job['root']} has no frames")
+    torch.manual_seed(0)
+    model = build_model(cfg).to(device).eval()
+    precision = job["precision"]
+    if job["reference"]:
+        net, inner = model, model
+    else:
+        net = optimize_for_inference(model, precision, device=device)
+        inner = net.model
+    timer = _StageTimer(inner, device)
+    scaled = _scaled_frames(dataset, [job["points"]] * (job["frames"] + job["warmup"])) if job.get("points") else None
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    rows: List[Dict[str, float]] = []
+    points: List[int] = []
+    with torch.no_grad():
+        for i in range(job["warmup"] + job["frames"]):
+            timer.ms.clear()
+            t0 = time.perf_counter()
+            frame = scaled[i] if scaled is not None else dataset[i % len(dataset)]
+            batch = collate([frame])
+            batch_points = batch.points.to(device)
+            sync()
+            t1 = time.perf_counter()
+            with autocast(precision if job["reference"] else "fp32", device):
+                output = net(batch_points)
+            sync()
+            t2 = time.perf_counter()
+            net.decode(output, batch.frame_ids)
+            sync()
+            t3 = time.perf_counter()
+            if i < job["warmup"]:
+                continue
+            forward = (t2 - t1) * 1e3
+            row = {"preprocess": (t1 - t0) * 1e3, **timer.ms, "decode": (t3 - t2) * 1e3}
+            row["other"] = forward - sum(timer.ms.values())
+            row["total"] = (t3 - t0) * 1e3
+            rows.append(row)
+            points.append(frame.points.shape[0])
+        # The cost of NMS with many boxes: every anchor above a zero threshold, nms_pre_max a class.
+        inner_decode = dict(inner.decode_kwargs)
+        inner.decode_kwargs = {**inner_decode, "score_threshold": 0.0}
+        t = time.perf_counter()
+        net.decode(output, batch.frame_ids)
+        sync()
+        decode_full = (time.perf_counter() - t) * 1e3
+        inner.decode_kwargs = inner_decode
+    totals = sorted(r["total"] for r in rows)
+    stages = {s: statistics.median(r.get(s, 0.0) for r in rows) for s in STAGES if any(s in r for r in rows)}
+    return {
+        "median_ms": statistics.median(totals),
+        "p90_ms": _percentile(totals, 0.9),
+        "peak_mem_mb": _peak_memory_mb(device),
+        "stages_ms": stages,
+        "decode_full_ms": decode_full,
+        "points_mean": statistics.mean(points),
+        "frames": len(rows),
+        "threads": torch.get_num_threads(),
+    }
+
+
+def _percentile(sorted_values: Sequence[float], q: float) -> float:
+    """Linear-interpolation percentile (numpy's default) of sorted values."""
+    pos = (len(sorted_values) - 1) * q
+    lo, hi = math.floor(pos), math.ceil(pos)
+    return sorted_values[lo] + (sorted_values[hi] - sorted_values[lo]) * (pos - lo)
+
+
+def _spawn(job: Dict[str, Any]) -> Dict[str, Any]:
+    env = dict(os.environ)
+    proc = subprocess.run([sys.executable, "-m", "mvfan.bench", json.dumps(job)], capture_output=True, text=True, env=env)
+    if proc.returncode != 0:
+        tail = (proc.stderr or proc.stdout).strip().splitlines()[-5:]
+        raise MvfanError(f"bench: the worker for {job['input']} / {job['model']} / {job['precision']} failed:\n  " + "\n  ".join(tail))
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+# ---------------------------------------------------------------------------------------- driver
+
+
+@dataclasses.dataclass
+class BenchOptions:
+    inputs: Sequence[str] = INPUTS
+    models: Sequence[str] = MODELS
+    precisions: Sequence[str] = PRECISIONS
+    frames: int = 30
+    warmup: int = 5
+    astyx_root: Optional[str] = None
+    astyx_split: Optional[str] = None
+    reference: bool = False
+    threads: int = 0
+    device: str = "cpu"
+    scaling: bool = False
+    scaling_points: Sequence[int] = SCALING_POINTS
+    progress: bool = True
+
+
+def _prepare_inputs(tmp: Path, opts: BenchOptions) -> Dict[str, Dict[str, str]]:
+    from mvfan.sim import write_dataset
+
+    n = max(opts.frames + opts.warmup, 8)
+    roots: Dict[str, Dict[str, str]] = {}
+    needed = {"astyx"} if opts.scaling else set(opts.inputs)
+    if "vod_1scan" in needed:
+        write_dataset("vod", tmp / "vod_1scan", n, scans=1, seed=0, progress=False, val_fraction=0.0)
+        roots["vod_1scan"] = {"root": str(tmp / "vod_1scan"), "split": "train", "source": "simulated"}
+    if "vod_5scan" in needed:
+        write_dataset("vod", tmp / "vod_5scan", n, scans=5, seed=0, progress=False, val_fraction=0.0)
+        roots["vod_5scan"] = {"root": str(tmp / "vod_5scan"), "split": "train", "source": "simulated"}
+    if "astyx" in needed:
+        real = find_astyx_root(opts.astyx_root)
+        if real is not None:
+            split = opts.astyx_split or ("dev_val" if (real / "ImageSets" / "dev_val.txt").is_file() else "train")
+            roots["astyx"] = {"root": str(real), "split": split, "source": f"real ({real}, split {split})"}
+        else:
+            write_dataset("astyx", tmp / "astyx", n, seed=0, progress=False, val_fraction=0.0)
+            roots["astyx"] = {"root": str(tmp / "astyx"), "split": "train", "source": "simulated"}
+    return roots
+
+
+def run_bench(opts: BenchOptions, log=print) -> Dict[str, Any]:
+    """Run every selected configuration; returns ``{INPUT: {MODEL: {PRECISION: figures}}}``
+    (``--scaling``: ``{"scaling": {POINTS: {MODEL: {PRECISION: figures}}}}``)."""
+    from tqdm import tqdm
+
+    if opts.frames < 1 or opts.warmup < 0:
+        raise MvfanError(f"bench: --frames must be >= 1 and --warmup >= 0, got {opts.frames} and {opts.warmup}")
+    with tempfile.TemporaryDirectory(prefix="mvfan-bench-") as tmp:
+        roots = _prepare_inputs(Path(tmp), opts)
+        for name, r in roots.items():
+            log(f"input {name}: {r['source']}")
+        base = dict(frames=opts.frames, warmup=opts.warmup, reference=opts.reference, threads=opts.threads, device=opts.device)
+        if opts.scaling:
+            keys = [(str(p), m, pr) for p in opts.scaling_points for m in opts.models for pr in opts.precisions]
+        else:
+            keys = [(i, m, pr) for i in opts.inputs for m in opts.models for pr in opts.precisions]
+        results: Dict[str, Any] = {}
+        for key in tqdm(keys, desc="bench", unit="config", disable=not opts.progress, dynamic_ncols=True):
+            first, model, precision = key
+            if opts.scaling:
+                job = dict(base, input="astyx", model=model, precision=precision, points=int(first), **roots["astyx"])
+            else:
+                job = dict(base, input=first, model=model, precision=precision, **roots[first])
+            job.pop("source")
+            results.setdefault(first, {}).setdefault(model, {})[precision] = _spawn(job)
+        return {"scaling": results} if opts.scaling else results
+
+
+def ratios(results: Dict[str, Any]) -> Dict[str, Dict[str, float]]:
+    """MVFAN / PointPillars median latency per input and precision (where both ran)."""
+    out: Dict[str, Dict[str, float]] = {}
+    for name, models in results.items():
+        if "mvfan" in models and "pointpillars" in models:
+            for precision, fig in models["mvfan"].items():
+                pp = models["pointpillars"].get(precision)
+                if pp:
+                    out.setdefault(name, {})[precision] = fig["median_ms"] / pp["median_ms"]
+    return out
+
+
+def format_results(results: Dict[str, Any]) -> str:
+    """The human-readable tables of :func:`run_bench`'s result."""
+    lines: List[str] = []
+    scaling = "scaling" in results
+    table = results["scaling"] if scaling else results
+    head = f"{'points' if scaling else 'input':<10}{'model':<14}{'prec':<6}{'pts':>7}{'median':>9}{'p90':>9}{'FPS':>7}{'peak MB':>9}  stages (median ms)"
+    lines.append(head)
+    for name, models in table.items():
+        for model, precisions in models.items():
+            for precision, f in precisions.items():
+                fps = 1e3 / f["median_ms"]
+                mem = f"{f['peak_mem_mb']:.0f}" if f["peak_mem_mb"] is not None else "n/a"
+                stages = " ".join(f"{k}={v:.1f}" for k, v in f["stages_ms"].items())
+                lines.append(f"{name:<10}{model:<14}{precision:<6}{f['points_mean']:>7.0f}{f['median_ms']:>9.1f}{f['p90_ms']:>9.1f}"
+                             f"{fps:>7.1f}{mem:>9}  {stages} | decode_full={f['decode_full_ms']:.1f}")
+    if not scaling:
+        r = ratios(results)
+        if r:
+            lines.append("")
+            lines.append("MVFAN / PointPillars median latency (same run): " + "; ".join(
+                f"{name} {p} {v:.2f}x" for name, per in r.items() for p, v in per.items()))
+    return "\n".join(lines)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Worker entry point: ``python -m mvfan.bench JOB_JSON`` prints one JSON line."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    result = run_worker(json.loads(argv[0]))
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,66 @@
+"""The `mvfan bench` subcommand (latency per frame; see :mod:`mvfan.bench`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from mvfan.errors import MvfanError
+
+BENCH_HELP = """\
+End-to-end inference latency per frame (pre-processing, network, decoding and NMS) of
+PointPillars and MVFAN on VoD single-scan, VoD 5-scan and Astyx inputs, in fp32 and bf16: median
+and p90 over the timed frames after warm-up, a per-stage breakdown, peak memory, and the
+MVFAN / PointPillars ratio of the same run. Each configuration runs in a fresh process. VoD inputs
+are simulated; Astyx inputs are the real release when found (--astyx-root, else
+../shared/datasets/astyx_hires2019), otherwise simulated. --scaling times Astyx-like frames of
+250 to 10k points instead.
+"""
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from mvfan.bench import INPUTS, MODELS, PRECISIONS, SCALING_POINTS
+
+    p = sub.add_parser("bench", help="inference latency per frame of PointPillars and MVFAN (median, p90, stages, memory)",
+                       description=BENCH_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--inputs", default=",".join(INPUTS), help=f"comma-separated inputs (default {','.join(INPUTS)})")
+    p.add_argument("--models", default=",".join(MODELS), help=f"comma-separated models (default {','.join(MODELS)})")
+    p.add_argument("--precisions", default=",".join(PRECISIONS), help=f"comma-separated precisions (default {','.join(PRECISIONS)})")
+    p.add_argument("--frames", type=int, default=30, help="timed frames per configuration (default 30)")
+    p.add_argument("--warmup", type=int, default=5, help="untimed frames first (default 5)")
+    p.add_argument("--astyx-root", help="the Astyx HiRes2019 release (default: ../shared/datasets/astyx_hires2019 when present)")
+    p.add_argument("--astyx-split", help="Astyx split list to read (default dev_val when listed, else train)")
+    p.add_argument("--reference", action="store_true", help="time the plain model instead of the optimised inference path")
+    p.add_argument("--threads", type=int, default=0, help="torch threads per worker (default: torch's choice)")
+    p.add_argument("--device", default="cpu", help="cpu (default), cuda, cuda:1, ...")
+    p.add_argument("--scaling", action="store_true", help="latency and peak memory against points per frame (Astyx-like frames)")
+    p.add_argument("--points", default=",".join(str(n) for n in SCALING_POINTS),
+                   help="points per frame for --scaling (default 250,1000,2000,5000,10000)")
+    p.add_argument("--json", action="store_true", help="print the figures as one JSON object {INPUT: {MODEL: {PRECISION: {...}}}}")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import sys
+
+    from mvfan.bench import INPUTS, MODELS, PRECISIONS, BenchOptions, _split_names, format_results, run_bench
+
+    try:
+        points = [int(t) for t in args.points.split(",") if t.strip()]
+    except ValueError:
+        raise MvfanError(f"--points: expected comma-separated integers, got {args.points!r}") from None
+    if not points or min(points) < 1:
+        raise MvfanError(f"--points: expected positive point counts, got {args.points!r}")
+    if args.device.split(":")[0] not in ("cpu", "cuda"):
+        raise MvfanError(f"--device: expected cpu or cuda[:N], got {args.device!r}")
+    opts = BenchOptions(
+        inputs=_split_names(args.inputs, INPUTS, "inputs"), models=_split_names(args.models, MODELS, "models"),
+        precisions=_split_names(args.precisions, PRECISIONS, "precisions"), frames=args.frames, warmup=args.warmup,
+        astyx_root=args.astyx_root, astyx_split=args.astyx_split, reference=args.reference, threads=args.threads,
+        device=args.device, scaling=args.scaling, scaling_points=points, progress=not args.no_progress and not args.json,
+    )
+    log = (lambda msg: print(msg, file=sys.stderr)) if args.json else print
+    results = run_bench(opts, log=log)
+    print(json.dumps(results, indent=1) if args.json else format_results(results))
+    return 0

@@ -1,0 +1,54 @@
+"""`mvfan bench`: the JSON layout, the stage breakdown and the scaling run (a few frames only)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+from mvfan.bench import STAGES, _percentile, ratios
+
+
+def _bench(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "mvfan", "bench", *args], capture_output=True, text=True, timeout=600)
+
+
+def test_bench_json_layout_and_ratio():
+    proc = _bench("--inputs", "vod_1scan", "--models", "pointpillars,mvfan", "--precisions", "bf16",
+                  "--frames", "2", "--warmup", "1", "--json")
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert list(out) == ["vod_1scan"] and set(out["vod_1scan"]) == {"pointpillars", "mvfan"}
+    for model, per in out["vod_1scan"].items():
+        fig = per["bf16"]
+        assert 0 < fig["median_ms"] <= fig["p90_ms"] and fig["peak_mem_mb"] > 100 and fig["frames"] == 2
+        assert set(fig["stages_ms"]) <= set(STAGES) and {"preprocess", "bev_view", "bev_backbone", "head", "decode"} <= set(fig["stages_ms"])
+        # The stages add up to the end-to-end time of a frame (medians of each, so only roughly).
+        assert 0.5 * fig["median_ms"] < sum(fig["stages_ms"].values()) < 1.5 * fig["p90_ms"]
+    assert {"cyl_view", "positional_map", "radar_backbone"} <= set(out["vod_1scan"]["mvfan"]["bf16"]["stages_ms"])
+    assert "cyl_view" not in out["vod_1scan"]["pointpillars"]["bf16"]["stages_ms"]
+    r = ratios(out)["vod_1scan"]["bf16"]
+    assert r == out["vod_1scan"]["mvfan"]["bf16"]["median_ms"] / out["vod_1scan"]["pointpillars"]["bf16"]["median_ms"]
+
+
+def test_bench_scaling_runs_a_fixed_point_count():
+    # Points drawn from the real Astyx frames when ../shared holds them, else from simulated ones.
+    proc = _bench("--scaling", "--points", "300", "--models", "mvfan", "--precisions", "bf16", "--frames", "1", "--warmup", "0", "--json")
+    assert proc.returncode == 0, proc.stderr
+    fig = json.loads(proc.stdout)["scaling"]["300"]["mvfan"]["bf16"]
+    assert fig["points_mean"] == 300 and fig["median_ms"] > 0
+
+
+def test_bench_refuses_unknown_names():
+    proc = _bench("--inputs", "kitti", "--json")
+    assert proc.returncode == 2 and "--inputs" in proc.stderr and "vod_1scan" in proc.stderr
+    proc = _bench("--scaling", "--points", "10,abc")
+    assert proc.returncode == 2 and "--points" in proc.stderr
+
+
+def test_percentile_interpolates_like_numpy():
+    import numpy as np
+
+    values = sorted([5.0, 1.0, 3.0, 10.0, 7.0])
+    assert abs(_percentile(values, 0.9) - float(np.percentile(values, 90))) < 1e-12
+    assert _percentile([4.0], 0.9) == 4.0
