@@ -266,7 +266,8 @@ class ViewEncoder(nn.Module):
             pillars = pillarize(cyl, offsets, self.grid, max_points_per_pillar=self.max_points_per_pillar)
             decorated = decorate_cylinder(xyz, cyl, features, pillars)  # (N, C + 8)
         pillar_features = self.pfn(decorated, pillars)  # (N, C') -> (P, pfn)
-        canvas = scatter_to_canvas(pillar_features, pillars)  # (P, pfn) -> (B, pfn, H, W)
+        channels_last = self.resnet is not None and self.resnet.uses_channels_last(xyz.device)
+        canvas = scatter_to_canvas(pillar_features, pillars, channels_last)  # (P, pfn) -> (B, pfn, H, W)
         if self.resnet is None:
             pillar_out = pillar_features  # (P, pfn)
         else:

@@ -133,12 +133,14 @@ def pillarize(coords: Tensor, offsets: Tensor, grid: GridSpec, max_points_per_pi
     )
 
 
-def scatter_to_canvas(pillar_features: Tensor, pillars: Pillars) -> Tensor:
+def scatter_to_canvas(pillar_features: Tensor, pillars: Pillars, channels_last: bool = False) -> Tensor:
     """Dense canvas of pillar features, zeros at empty pixels (differentiable).
 
     Args:
         pillar_features: (P, C) features of each pillar.
         pillars: the pillars.
+        channels_last: lay the canvas out channels_last in memory (each pillar's C values are then
+            one contiguous write, and channels_last convolutions need no conversion).
 
     Returns:
         (B, C, H, W) canvas with the dtype and device of ``pillar_features``.
@@ -147,6 +149,10 @@ def scatter_to_canvas(pillar_features: Tensor, pillars: Pillars) -> Tensor:
         raise ValueError(f"pillar_features must be ({pillars.num_pillars}, C), got shape {tuple(pillar_features.shape)}")
     height, width = pillars.canvas_hw
     channels = pillar_features.shape[1]
+    if channels_last:
+        canvas = pillar_features.new_zeros(pillars.batch_size, height * width, channels)  # (B, H*W, C)
+        canvas[pillars.pillar_batch, pillars.pillar_pixel()] = pillar_features
+        return canvas.view(pillars.batch_size, height, width, channels).permute(0, 3, 1, 2)  # (B, C, H, W) channels_last
     canvas = pillar_features.new_zeros(pillars.batch_size, channels, height * width)  # (B, C, H*W)
     # Advanced indices on dims 0 and 2 put the pillar dim first: the target slice is (P, C).
     # Pixels never collide within a frame (the collapsed axis has one cell).
