@@ -26,7 +26,7 @@ from mvfan.model.anchors import AnchorGenerator
 from mvfan.model.assigner import assign_batch
 from mvfan.model.bev_backbone import BevBackbone
 from mvfan.model.losses import HeadLossConfig, anchor_head_loss, sigmoid_focal_loss
-from mvfan.model.multiview import ViewEncoder
+from mvfan.model.multiview import _MIN_CHANNELS_LAST_CPU, ViewEncoder
 from mvfan.model.positional_map import PositionalMap
 from mvfan.model.postprocess import decode_detections
 from mvfan.model.radar_backbone import RadarFeatureBackbone
@@ -133,6 +133,27 @@ class MVFAN(nn.Module):
         self.matched_iou, self.unmatched_iou = tuple(matched_iou), tuple(unmatched_iou)
         self.head_loss, self.weight_ax = head_loss, weight_ax
         self.decode_kwargs = dict(decode or {})
+        self._anchor_cache: Dict[Tuple[Tuple[int, int], str], Tuple[Tensor, Tensor]] = {}
+
+    def use_channels_last(self, device: torch.device) -> bool:
+        """Store the 2D networks' weights channels_last and run them that way (faster convolutions
+        with oneDNN and cuDNN, in training as in inference). Returns whether the BEV backbone does.
+
+        On the CPU a network narrower than 16 channels keeps the default layout (torch 2.13's
+        oneDNN backward of narrow channels_last convolutions corrupts memory, see multiview.py).
+        """
+        device = torch.device(device)
+        for view in (self.bev_view, self.cyl_view):
+            if view is not None and view.resnet is not None and view.resnet.uses_channels_last(device):
+                view.resnet.stages.to(memory_format=torch.channels_last)
+        convs = [m for m in self.backbone.modules() if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d))]
+        narrow = min(min(c.in_channels, c.out_channels) for c in convs) < _MIN_CHANNELS_LAST_CPU
+        if device.type == "cpu" and narrow:
+            return False
+        self.backbone.to(memory_format=torch.channels_last)
+        self.head.to(memory_format=torch.channels_last)
+        self.backbone.channels_last = True
+        return True
 
     # ------------------------------------------------------------------ forward
 
@@ -165,19 +186,28 @@ class MVFAN(nn.Module):
         x = self.radar_backbone(m0, xyz, radar, offsets) if self.radar_backbone is not None else m0  # (N, d0)
         if self.multi_view or self.radar_assisted:
             pillar_x = scatter_max(x, bev.pillars.point_pillar, bev.pillars.num_pillars)  # (P, d0)
-            canvas = scatter_to_canvas(pillar_x, bev.pillars)  # (B, d0, nx, ny)
+            canvas = scatter_to_canvas(pillar_x, bev.pillars, self.backbone.channels_last)  # (B, d0, nx, ny)
         else:
             canvas = bev.canvas  # (B, 64, nx, ny)
         radar_map = None
         if self.radar_assisted:
             pillar_r = scatter_max(radar, bev.pillars.point_pillar, bev.pillars.num_pillars)  # (P, |R|)
-            radar_map = scatter_to_canvas(pillar_r, bev.pillars)  # (B, |R|, nx, ny)
+            radar_map = scatter_to_canvas(pillar_r, bev.pillars, self.backbone.channels_last)  # (B, |R|, nx, ny)
         feature = self.backbone(canvas, radar_map)  # (B, 384, nx/2, ny/2)
         head = self.head(feature)
-        hw = tuple(feature.shape[-2:])
-        anchors = self.anchor_generator.anchors(hw, device=feature.device, dtype=torch.float32)  # (A, 7)
-        anchor_classes = self.anchor_generator.anchor_classes(hw, device=feature.device)  # (A,)
+        anchors, anchor_classes = self._anchors(tuple(feature.shape[-2:]), feature.device)  # (A, 7), (A,)
         return ModelOutput(head, anchors, anchor_classes, aux_logits, xyz, offsets)
+
+    def _anchors(self, hw: Tuple[int, int], device: torch.device) -> Tuple[Tensor, Tensor]:
+        """The anchors and their classes for a head map of size ``hw``, computed once per device
+        (they depend on the config only; callers treat them as read-only)."""
+        key = (hw, str(device))
+        cached = self._anchor_cache.get(key)
+        if cached is None:
+            cached = (self.anchor_generator.anchors(hw, device=device, dtype=torch.float32),
+                      self.anchor_generator.anchor_classes(hw, device=device))
+            self._anchor_cache[key] = cached
+        return cached
 
     # ------------------------------------------------------------------ loss and decoding
 
