@@ -357,17 +357,3 @@ def test_ops_follow_the_device():
     cpu = (knn(xyz, offsets, 8)[0], farthest_point_sample(xyz, offsets)[0])
     gpu = (knn(xyz.cuda(), offsets.cuda(), 8)[0], farthest_point_sample(xyz.cuda(), offsets.cuda())[0])
     assert all(g.device.type == "cuda" and torch.equal(g.cpu(), c) for g, c in zip(gpu, cpu))
-
-
-def test_knn_small_row_sort_equals_the_topk_path(monkeypatch):
-    """Rows of up to _SORT_WHOLE_ROWS references are sorted whole; the topk path gives the same neighbours."""
-    import mvfan.ops.knn as knn_module
-
-    for integer in (True, False):  # integer points: many exact ties
-        xyz, offsets = packed(integer=integer)
-        for k in (1, 4, 16):
-            small = knn_module.knn(xyz, offsets, k)
-            monkeypatch.setattr(knn_module, "_SORT_WHOLE_ROWS", 0)
-            topk = knn_module.knn(xyz, offsets, k)
-            monkeypatch.setattr(knn_module, "_SORT_WHOLE_ROWS", 512)
-            assert torch.equal(small[0], topk[0]) and torch.equal(small[1], topk[1])

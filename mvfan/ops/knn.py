@@ -37,10 +37,6 @@ def _block_sqdist(query: Tensor, ref: Tensor) -> Tensor:
     return query_aug @ ref_aug.T  # (Q, R)
 
 
-# Rows up to this many references are sorted whole (radar frames in range: a few hundred points).
-_SORT_WHOLE_ROWS = 512
-
-
 def _lowest_tied(dist: Tensor, k: int) -> Tensor:
     """(Q, k) ascending columns of the k smallest entries per row, taking the lowest columns of
     a tie group that straddles the k-th place (a full pass over the rows; used only then)."""
@@ -56,9 +52,6 @@ def _lowest_tied(dist: Tensor, k: int) -> Tensor:
 def _smallest_k(dist: Tensor, k: int) -> Tensor:
     """(Q, k) columns of the k smallest entries per row of (Q, R) ``dist``, k <= R: ascending
     value, ties broken by the lower column (exactly, also when a tie straddles the k-th place)."""
-    if dist.shape[1] <= _SORT_WHOLE_ROWS:
-        # Small frames: one stable sort of the whole rows gives exactly this order, with fewer ops.
-        return torch.sort(dist, dim=1, stable=True).indices[:, :k]  # (Q, k)
     take = min(k + 1, dist.shape[1])
     values, cols = torch.topk(dist, take, dim=1, largest=False, sorted=True)  # (Q, take)
     cols = cols[:, :k].clone()  # (Q, k)
