@@ -255,6 +255,11 @@ class TrainConfig:
             this many training micro-batches (0: keep the running statistics).
         best_metric: validation figure that picks the best checkpoint, a path into the
             evaluation JSON (``entire_area.mAP.3d.r11``); empty: the dataset's headline.
+        skip_bad_frames: the start-up check of the splits found frames that cannot be used
+            (listed twice, files missing, files unreadable): train and validate on the others
+            instead of stopping with the list (frames without points or labels always take part).
+        max_nonfinite_steps: stop the run (checkpoint saved) after this many optimizer steps in a
+            row skipped for a non-finite loss or gradient (0: never stop).
     """
 
     epochs: int = 80
@@ -276,13 +281,15 @@ class TrainConfig:
     log_every_steps: int = 10
     precise_bn_batches: int = 16
     best_metric: str = ""
+    skip_bad_frames: bool = False
+    max_nonfinite_steps: int = 20
 
     def __post_init__(self) -> None:
         for key in ("epochs", "batch_size", "log_every_steps"):
             if getattr(self, key) < 1:
                 raise FieldError(key, f"must be >= 1, got {getattr(self, key)}")
         for key in ("max_steps", "micro_batch_size", "num_workers", "eval_every_epochs", "checkpoint_every_steps",
-                    "precise_bn_batches", "grad_clip_norm", "weight_decay"):
+                    "precise_bn_batches", "grad_clip_norm", "weight_decay", "max_nonfinite_steps"):
             if getattr(self, key) < 0:
                 raise FieldError(key, f"must be >= 0, got {getattr(self, key)}")
         if self.micro_batch_size > self.batch_size:
@@ -321,6 +328,8 @@ class Config:
                 getattr(self, grid)
             except ValueError as exc:
                 raise FieldError(key, str(exc)) from None
+            except OverflowError:  # (upper - lower) / cell is infinite: 1e308 ranges or 1e-300 cells
+                raise FieldError(key, "range / cell size gives more cells than a float can count") from None
 
     @property
     def bev_grid(self) -> GridSpec:
@@ -386,7 +395,67 @@ def _resolve(path_or_name: PathLike) -> Path:
 
 def config_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Config:
     """Build and validate a :class:`Config` from a plain mapping; errors name ``source``."""
-    return to_dataclass(Config, data, "", source)
+    try:
+        return to_dataclass(Config, data, "", source)
+    except OverflowError:  # an integer given for a float field and too big for one (YAML ints are unbounded)
+        where = _huge_int_path(data, "")
+        raise ConfigError(f"{source}: {where}: expected a number within the float range (about 1.8e308)") from None
+
+
+def _huge_int_path(value: Any, path: str) -> Optional[str]:
+    """Key path of the first integer in ``value`` that does not fit a float, or None."""
+    if isinstance(value, int) and not isinstance(value, bool):
+        try:
+            float(value)
+        except OverflowError:
+            return path or "<top level>"
+        return None
+    items = value.items() if isinstance(value, Mapping) else enumerate(value) if isinstance(value, (list, tuple)) else ()
+    for key, item in items:
+        found = _huge_int_path(item, f"{path}[{key}]" if isinstance(key, int) else (f"{path}.{key}" if path else str(key)))
+        if found:
+            return found
+    return None
+
+
+def _read_config_yaml(path: Path) -> Dict[str, Any]:
+    """:func:`read_yaml`, with what an untrusted file can make the parser raise turned into ConfigErrors."""
+    try:
+        return read_yaml(path)
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start}); a config is a UTF-8 YAML file") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: invalid YAML: lists or mappings nested too deeply") from None
+    except (ValueError, TypeError, KeyError, IndexError, AttributeError, OverflowError) as exc:
+        # PyYAML's safe constructors leak these for values they cannot build: an integer beyond
+        # Python's 4300-digit limit, `!!timestamp astyx`, `!!bool maybe`, `!!int ""`, ...
+        line = _unreadable_scalar_line(path)
+        where = f"{path}, line {line}" if line is not None else str(path)
+        raise ConfigError(f"{where}: invalid YAML: a value cannot be read ({type(exc).__name__}: {exc})"[:300]) from None
+
+
+def _unreadable_scalar_line(path: Path) -> Optional[int]:
+    """1-based line of the first scalar that PyYAML's safe constructors fail on (None if none is found)."""
+    try:
+        root = yaml.compose(path.read_text(encoding="utf-8"), Loader=yaml.SafeLoader)
+    except (OSError, ValueError, yaml.YAMLError, RecursionError):
+        return None
+    loader, stack, seen = yaml.SafeLoader(""), [root], set()
+    while stack:
+        node = stack.pop()
+        if node is None or id(node) in seen:
+            continue
+        seen.add(id(node))
+        if isinstance(node, yaml.ScalarNode):
+            try:
+                loader.construct_object(node)
+            except Exception:  # noqa: BLE001 - locating the failure that read_yaml already reported
+                return node.start_mark.line + 1
+        elif isinstance(node, yaml.MappingNode):
+            stack.extend(v for pair in reversed(node.value) for v in reversed(pair))
+        elif isinstance(node, yaml.SequenceNode):
+            stack.extend(reversed(node.value))
+    return None
 
 
 def load_config(path_or_name: PathLike, overrides: Sequence[str] = ()) -> Config:
@@ -398,7 +467,7 @@ def load_config(path_or_name: PathLike, overrides: Sequence[str] = ()) -> Config
         overrides: ``"a.b=value"`` strings, applied in order before the config is built.
     """
     path = _resolve(path_or_name)
-    raw = read_yaml(path)
+    raw = _read_config_yaml(path)
     for text in overrides:
         apply_override(Config, raw, text)
     source = str(path) + (" (with --set overrides)" if overrides else "")

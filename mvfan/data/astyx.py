@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -17,7 +18,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from mvfan.data.dataset import RadarDataset, Transform, check_split_frames, make_frame, read_split_file, require_dir, select_columns
-from mvfan.data.kitti_format import read_text
+from mvfan.data.kitti_format import MIN_SIZE_M, read_text
 from mvfan.errors import DataFormatError, PathLike
 from mvfan.structures import Frame
 
@@ -115,10 +116,22 @@ def _numbers(obj: Dict[str, Any], key: str, n: int, path: PathLike, where: str) 
         raise DataFormatError(path, f"{where}: expected a list of {n} numbers, got {value!r}"[:200], field=key)
     out = []
     for v in value:
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        number = json_number(v)
+        if number is None:
             raise DataFormatError(path, f"{where}: expected finite numbers, got {value!r}"[:200], field=key)
-        out.append(float(v))
+        out.append(number)
     return tuple(out)
+
+
+def json_number(value: Any) -> Optional[float]:
+    """A JSON value as a finite float, or None: not a number, a bool, NaN / Infinity, or an integer beyond float range."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return None
+    try:
+        number = float(value)
+    except OverflowError:  # JSON integers are unbounded: 1 followed by 400 zeros
+        return None
+    return number if math.isfinite(number) else None
 
 
 def parse_astyx_object(obj: Any, path: PathLike, index: int) -> AstyxObject:
@@ -130,17 +143,17 @@ def parse_astyx_object(obj: Any, path: PathLike, index: int) -> AstyxObject:
             raise DataFormatError(path, f"{where}: missing key {key!r}", field=key)
     name = obj["classname"]
     if name not in ASTYX_CLASSES:
-        raise DataFormatError(path, f"{where}: unknown class {name!r}; Astyx classes are {', '.join(ASTYX_CLASSES)}", field="classname")
+        raise DataFormatError(path, f"{where}: unknown class {name!r:.60}; Astyx classes are {', '.join(ASTYX_CLASSES)}", field="classname")
     center = _numbers(obj, "center3d", 3, path, where)
     dims = _numbers(obj, "dimension3d", 3, path, where)
-    if min(dims) <= 0:
-        raise DataFormatError(path, f"{where}: sizes must be positive, got {list(dims)}", field="dimension3d")
+    if min(dims) < MIN_SIZE_M:
+        raise DataFormatError(path, f"{where}: sizes must be positive (at least {MIN_SIZE_M:.3g}), got {list(dims)}", field="dimension3d")
     quat = _numbers(obj, "orientation_quat", 4, path, where)
     if math.sqrt(sum(v * v for v in quat)) < 1e-6:
         raise DataFormatError(path, f"{where}: zero quaternion", field="orientation_quat")
     occlusion = obj["occlusion"]
     if isinstance(occlusion, bool) or occlusion not in (0, 1, 2):
-        raise DataFormatError(path, f"{where}: expected occlusion 0, 1 or 2, got {occlusion!r}", field="occlusion")
+        raise DataFormatError(path, f"{where}: expected occlusion 0, 1 or 2, got {occlusion!r:.60}", field="occlusion")
     measured = {}
     for key, value in obj.items():
         if key.lower() == "measured_by" and isinstance(value, dict):
@@ -152,11 +165,36 @@ def parse_astyx_object(obj: Any, path: PathLike, index: int) -> AstyxObject:
 
 
 def read_json(path: PathLike) -> Any:
+    """The parsed JSON document of a file; any parse failure is a DataFormatError naming the file."""
     text = read_text(path)
     try:
         return json.loads(text)
     except json.JSONDecodeError as err:
         raise DataFormatError(path, f"invalid JSON: {err.msg}", line=err.lineno) from None
+    except ValueError:  # an integer literal beyond Python's digit limit (4300 digits)
+        long_number = re.search(r"[0-9]{4301,}", text)
+        line = text.count("\n", 0, long_number.start()) + 1 if long_number else None
+        raise DataFormatError(path, "invalid JSON: an integer with more than 4300 digits", line=line) from None
+    except RecursionError:
+        raise DataFormatError(path, "invalid JSON: arrays or objects nested too deeply", line=_deep_nesting_line(text)) from None
+
+
+def _deep_nesting_line(text: str, depth_limit: int = 500) -> Optional[int]:
+    """1-based line where ``[`` / ``{`` nesting first exceeds ``depth_limit`` (strings skipped), or None."""
+    depth, in_string, escaped = 0, False, False
+    for i, char in enumerate(text):
+        if in_string:
+            in_string = escaped or char != '"'
+            escaped = not escaped and char == "\\"
+        elif char == '"':
+            in_string = True
+        elif char in "[{":
+            depth += 1
+            if depth > depth_limit:
+                return text.count("\n", 0, i) + 1
+        elif char in "]}":
+            depth -= 1
+    return None
 
 
 def read_astyx_objects(path: PathLike) -> List[AstyxObject]:
@@ -189,13 +227,12 @@ class AstyxCalibration:
 
 
 def _matrix(value: Any, shape: Tuple[int, int], path: PathLike, field: str) -> np.ndarray:
-    try:
-        m = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        m = None
-    if m is None or m.shape != shape or not np.isfinite(m).all():
-        raise DataFormatError(path, f"expected a finite {shape[0]}x{shape[1]} matrix", field=field)
-    return m
+    rows = value if isinstance(value, list) and all(isinstance(r, list) for r in value) else []
+    numbers = [json_number(v) for r in rows for v in r]
+    if len(rows) != shape[0] or any(len(r) != shape[1] for r in rows) or None in numbers:
+        raise DataFormatError(path, f"expected a finite {shape[0]}x{shape[1]} matrix (a list of {shape[0]} lists of "
+                              f"{shape[1]} numbers), got {value!r}"[:200], field=field)
+    return np.array(numbers, dtype=np.float64).reshape(shape)
 
 
 def read_astyx_calibration(path: PathLike) -> AstyxCalibration:
@@ -204,15 +241,22 @@ def read_astyx_calibration(path: PathLike) -> AstyxCalibration:
     sensors = data.get("sensors") if isinstance(data, dict) else None
     if not isinstance(sensors, list):
         raise DataFormatError(path, "expected a JSON object with a 'sensors' list", field="sensors")
-    by_uid = {s.get("sensor_uid"): s.get("calib_data", {}) for s in sensors if isinstance(s, dict)}
+    by_uid = {s["sensor_uid"]: s.get("calib_data", {}) for s in sensors if isinstance(s, dict) and isinstance(s.get("sensor_uid"), str)}
     if "camera_front" not in by_uid:
-        raise DataFormatError(path, f"no sensor 'camera_front' (found {sorted(map(str, by_uid))})", field="sensor_uid")
+        raise DataFormatError(path, f"no sensor 'camera_front' (found {sorted(by_uid)})"[:200], field="sensor_uid")
     cam = by_uid["camera_front"]
     if not isinstance(cam, dict) or "T_to_ref_COS" not in cam or "K" not in cam:
         raise DataFormatError(path, "camera_front calib_data needs 'T_to_ref_COS' and 'K'", field="camera_front")
+    camera_to_radar = _matrix(cam["T_to_ref_COS"], (4, 4), path, "camera_front.T_to_ref_COS")
+    # radar -> camera is the inverse: refuse a matrix without a finite one here, not at projection time.
+    with np.errstate(all="ignore"):
+        det = np.linalg.det(camera_to_radar)
+        inverse = np.linalg.inv(camera_to_radar) if np.isfinite(det) and abs(det) > 1e-9 else None
+    if inverse is None or not np.isfinite(inverse).all():
+        raise DataFormatError(path, f"camera_front T_to_ref_COS is not invertible (determinant {det:g})", field="camera_front.T_to_ref_COS")
     lidar = by_uid.get("lidar_vlp16")
     return AstyxCalibration(
-        camera_to_radar=_matrix(cam["T_to_ref_COS"], (4, 4), path, "camera_front.T_to_ref_COS"),
+        camera_to_radar=camera_to_radar,
         camera_K=_matrix(cam["K"], (3, 3), path, "camera_front.K"),
         lidar_to_radar=_matrix(lidar["T_to_ref_COS"], (4, 4), path, "lidar_vlp16.T_to_ref_COS") if isinstance(lidar, dict) and "T_to_ref_COS" in lidar else None,
     )

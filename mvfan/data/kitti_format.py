@@ -20,6 +20,8 @@ import numpy as np
 from mvfan.errors import DataFormatError, PathLike
 
 LABEL_FIELDS = ("type", "f2", "occluded", "alpha", "x1", "y1", "x2", "y2", "h", "w", "l", "x", "y", "z", "rotation_y", "score")
+# The smallest size a box may have: below it a positive float64 size becomes 0 once cast to float32.
+MIN_SIZE_M = float(np.finfo(np.float32).tiny)
 _CALIB_SIZES = {"P0": 12, "P1": 12, "P2": 12, "P3": 12, "R0_rect": 9, "Tr_velo_to_cam": 12, "Tr_imu_to_velo": 12}
 
 
@@ -128,8 +130,16 @@ def parse_vod_calib(path: PathLike, text: Optional[str] = None) -> VodCalibratio
         if key not in values:
             raise DataFormatError(path, f"missing calibration entry {key!r} (found {sorted(values)})", field=key)
     tr = values["Tr_velo_to_cam"].reshape(3, 4)
-    if abs(np.linalg.det(tr[:, :3])) < 1e-6:
-        raise DataFormatError(path, "Tr_velo_to_cam rotation is singular", field="Tr_velo_to_cam")
+    # camera -> radar is the inverse: refuse a transform without a finite one here, not when boxes convert.
+    with np.errstate(all="ignore"):
+        det = np.linalg.det(tr[:, :3])
+        invertible = np.isfinite(det) and abs(det) >= 1e-6
+        if invertible:
+            m = np.eye(4)
+            m[:3] = tr
+            invertible = bool(np.isfinite(np.linalg.inv(m)).all())
+    if not invertible:
+        raise DataFormatError(path, f"Tr_velo_to_cam rotation is singular or not finitely invertible (determinant {det:g})", field="Tr_velo_to_cam")
     return VodCalibration(P2=values["P2"].reshape(3, 4), R0_rect=values["R0_rect"].reshape(3, 3), Tr_velo_to_cam=tr)
 
 
@@ -193,8 +203,8 @@ def parse_label_line(raw: str, path: PathLike, number: int, *, allow_unknown_occ
         raise DataFormatError(path, f"expected an occlusion level {expected}, got {tokens[2]!r}", line=number, field="occluded")
     h, w, l = nums[5], nums[6], nums[7]
     for name, value in (("h", h), ("w", w), ("l", l)):
-        if value <= 0:
-            raise DataFormatError(path, f"expected a positive size, got {value}", line=number, field=name)
+        if value < MIN_SIZE_M:
+            raise DataFormatError(path, f"expected a positive size (at least {MIN_SIZE_M:.3g}), got {value:g}", line=number, field=name)
     return KittiObject(
         type=tokens[0], f2=tokens[1], occluded=int(occluded), alpha=nums[0], bbox=tuple(nums[1:5]),
         h=h, w=w, l=l, location=tuple(nums[8:11]), rotation_y=nums[11],

@@ -66,7 +66,10 @@ def read_vod_points(path: PathLike) -> np.ndarray:
         raise DataFormatError(path, "point file not found") from None
     if size % 28:
         raise DataFormatError(path, f"file size {size} bytes is not a multiple of 28 (7 float32 columns a point): truncated or not a VoD radar file")
-    points = np.fromfile(path, dtype="<f4").reshape(-1, 7)
+    try:
+        points = np.fromfile(path, dtype="<f4").reshape(-1, 7)
+    except OSError as err:
+        raise DataFormatError(path, f"cannot read the point file: {err.strerror or err}") from None
     bad = ~np.isfinite(points)
     if bad.any():
         row, col = (int(v) for v in np.argwhere(bad)[0])

@@ -30,26 +30,32 @@ from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence
 
 import numpy as np
 
-from mvfan.data.astyx import ASTYX_CLASSES, AstyxObject, parse_astyx_object, read_json
+from mvfan.data.astyx import ASTYX_CLASSES, AstyxObject, json_number, parse_astyx_object, read_json
 from mvfan.data.kitti_format import KittiObject, VodCalibration, parse_label_line, radar_to_camera_boxes, read_text
 from mvfan.errors import DataFormatError, MvfanError, PathLike
 from mvfan.sim.files import write_atomic
 from mvfan.structures import Detections
 
 __all__ = [
-    "ScoredAstyxObject", "astyx_detection_json", "astyx_detection_records", "read_astyx_dir", "read_kitti_dir",
+    "ScoredAstyxObject", "astyx_detection_json", "astyx_detection_records", "frame_file", "read_astyx_dir", "read_kitti_dir",
     "vod_detection_objects", "vod_detection_records", "write_astyx_detection_file", "write_astyx_detections",
     "write_vod_detection_file", "write_vod_detections", "yaw_to_quaternion",
 ]
 
 # Frame ids become file names: the characters ImageSets lists allow (mvfan.data.dataset), nothing else.
-_FRAME_ID = re.compile(r"^[A-Za-z0-9_\-]+$")
+_FRAME_ID = re.compile(r"[A-Za-z0-9_\-]+")
 UNKNOWN = -1  # truncation / occlusion of a detection: KITTI and OpenPCDet result files write -1
 
 
-def _check_frame_id(frame_id: str) -> None:
-    if not isinstance(frame_id, str) or not _FRAME_ID.match(frame_id):
-        raise MvfanError(f"detections: frame id {frame_id!r} cannot be a file name (letters, digits, '_' or '-' only)")
+def frame_file(out_dir: PathLike, frame_id: str, suffix: str, what: str = "detections") -> Path:
+    """``<out_dir>/<frame_id><suffix>``, refusing a frame id that is not a plain file name.
+
+    Frame ids come from split lists and other files a user may not have written: ``../x``, an
+    absolute path, a separator or a newline must never let a writer leave ``out_dir``.
+    """
+    if not isinstance(frame_id, str) or not _FRAME_ID.fullmatch(frame_id):
+        raise MvfanError(f"{what}: frame id {frame_id!r:.80} cannot be a file name (letters, digits, '_' or '-' only)")
+    return Path(out_dir) / f"{frame_id}{suffix}"
 
 
 def _boxes64(detections: Detections) -> np.ndarray:
@@ -212,14 +218,13 @@ def _scored_object(obj: Any, path: Path, index: int, require_score: bool) -> Sco
     # Detection files carry no occlusion: parse with a placeholder level, then mark it unknown.
     parsed = parse_astyx_object(obj if "occlusion" in obj else {**obj, "occlusion": 0}, path, index)
     occlusion = parsed.occlusion if "occlusion" in obj else UNKNOWN
-    score = obj.get("score")
-    valid = isinstance(score, (int, float)) and not isinstance(score, bool) and math.isfinite(score)
-    if require_score and not valid:
-        problem = "missing key 'score'" if "score" not in obj else f"expected a finite number as score, got {score!r}"
+    score = json_number(obj.get("score"))
+    if require_score and score is None:
+        problem = "missing key 'score'" if "score" not in obj else f"expected a finite number as score, got {obj['score']!r}"[:200]
         raise DataFormatError(path, f"{where}: {problem}", field="score")
     values = {f.name: getattr(parsed, f.name) for f in dataclasses.fields(AstyxObject)}
     values["occlusion"] = occlusion
-    return ScoredAstyxObject(**values, score=float(score) if valid else None)
+    return ScoredAstyxObject(**values, score=score)
 
 
 # --------------------------------------------------------------------------- shared
@@ -250,11 +255,10 @@ def _write_all(out_dir: PathLike, detections: Iterable[Detections], suffix: str,
     paths: List[Path] = []
     seen = set()
     for det in detections:
-        _check_frame_id(det.frame_id)
+        path = frame_file(out, det.frame_id, suffix)
         if det.frame_id in seen:
             raise MvfanError(f"detections: frame {det.frame_id!r} given twice; one file a frame")
         seen.add(det.frame_id)
-        path = out / f"{det.frame_id}{suffix}"
         write_one(path, det)
         paths.append(path)
     return paths
@@ -269,7 +273,12 @@ def _frame_paths(directory: PathLike, frame_ids: Optional[Sequence[str]], suffix
         if not found:
             raise DataFormatError(folder, f"no {what} files (*{suffix}) in this folder; expected one <frame_id>{suffix} a frame")
         return {p.name[: -len(suffix)]: p for p in found}
-    paths = {str(i): folder / f"{i}{suffix}" for i in frame_ids}
+    ids = [str(i) for i in frame_ids]
+    unsafe = [i for i in ids if not _FRAME_ID.fullmatch(i)]
+    if unsafe:
+        raise DataFormatError(folder, f"listed frame id {unsafe[0][:60]!r} cannot be a file name in this folder "
+                              "(letters, digits, '_' or '-' only)")
+    paths = {i: folder / f"{i}{suffix}" for i in ids}
     missing = [i for i, p in paths.items() if not p.is_file()]
     if missing:
         raise DataFormatError(folder, f"{len(missing)} of {len(paths)} listed frames have no {what} file (first: "

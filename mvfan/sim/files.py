@@ -13,7 +13,14 @@ def write_atomic(path: Path, data: Union[str, bytes]) -> None:
     tmp = path.with_name(path.name + ".tmp")
     if isinstance(data, str):
         data = data.encode("utf-8")
-    with open(tmp, "wb") as handle:
+    # A stray temp file (or a symlink planted in its place) is removed, and the new one is created
+    # exclusively and never through a link, so the write cannot land outside the folder.
+    try:
+        os.unlink(tmp)
+    except FileNotFoundError:
+        pass
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_BINARY", 0)
+    with os.fdopen(os.open(tmp, flags, 0o644), "wb") as handle:
         handle.write(data)
     os.replace(tmp, path)
 

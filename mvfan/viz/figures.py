@@ -8,6 +8,7 @@ from typing import List, Mapping, Optional
 from mvfan.data.collate import collate
 from mvfan.engine.inference import predict_batch
 from mvfan.errors import MvfanError
+from mvfan.eval.detection_files import frame_file
 from mvfan.structures import Detections
 from mvfan.viz.bev import render_frame
 
@@ -35,11 +36,12 @@ def render_figures(model, cfg, dataset, indices: List[int], out: Path, *, device
     paths = []
     for i in indices:
         frame = dataset[i]
+        path = frame_file(out, frame.frame_id, ".png", "figures")  # never a path outside ``out``
         if detections is not None and frame.frame_id in detections:
             det = detections[frame.frame_id]
         else:
             det = predict_batch(model, collate([frame]), device, precision)[0]
-        paths.append(render_frame(out / f"{frame.frame_id}.png", frame, det, point_range_m=cfg.data.point_range_m,
+        paths.append(render_frame(path, frame, det, point_range_m=cfg.data.point_range_m,
                                   score_threshold=score_threshold,
                                   title=f"{cfg.data.dataset} frame {frame.frame_id}: ground truth and predictions (score >= {score_threshold:g})"))
     return paths
