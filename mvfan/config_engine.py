@@ -229,19 +229,28 @@ def apply_override(root: type, raw: Dict[str, Any], text: str) -> None:
 
 
 
-def _check_duplicate_keys(node: Any, source: str) -> None:
-    # PyYAML silently keeps the last of two equal keys; a strict loader refuses them.
-    if isinstance(node, yaml.SequenceNode):
-        for item in node.value:
-            _check_duplicate_keys(item, source)
-    elif isinstance(node, yaml.MappingNode):
-        seen = set()
-        for key, value in node.value:
-            if isinstance(key, yaml.ScalarNode):
-                if key.value in seen:
-                    raise ConfigError(f"{source}, line {key.start_mark.line + 1}: duplicate key {key.value!r}")
-                seen.add(key.value)
-            _check_duplicate_keys(value, source)
+def _check_duplicate_keys(root: Any, source: str) -> None:
+    """Refuse equal keys in one mapping (PyYAML silently keeps the last; a strict loader refuses them).
+
+    Every node is visited once: aliases share nodes, so a recursive walk would take exponential
+    time on a "billion laughs" file of nested aliases.
+    """
+    stack, seen_nodes = [root], set()
+    while stack:
+        node = stack.pop()
+        if id(node) in seen_nodes:
+            continue
+        seen_nodes.add(id(node))
+        if isinstance(node, yaml.SequenceNode):
+            stack.extend(node.value)
+        elif isinstance(node, yaml.MappingNode):
+            keys = set()
+            for key, value in node.value:
+                if isinstance(key, yaml.ScalarNode):
+                    if key.value in keys:
+                        raise ConfigError(f"{source}, line {key.start_mark.line + 1}: duplicate key {key.value!r}")
+                    keys.add(key.value)
+                stack.append(value)
 
 
 def read_yaml(path: PathLike) -> Dict[str, Any]:
