@@ -44,6 +44,8 @@ def add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--device", help="cpu, cuda, cuda:N or mps (default: CUDA when available, else CPU)")
     p.add_argument("--num-workers", type=int, help="DataLoader workers (overrides train.num_workers)")
     p.add_argument("--no-val", action="store_true", help="do not validate (no best.pt); for splits without ground truth")
+    p.add_argument("--skip-bad-frames", action="store_true", help="same as --set train.skip_bad_frames=true: leave out the "
+                   "frames the start-up check finds unusable (listed twice, files missing or unreadable) instead of stopping")
     p.add_argument("--overwrite", action="store_true", help="start afresh in an --out folder that holds a run")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(run=run_train)
@@ -60,7 +62,8 @@ def run_train(args: argparse.Namespace) -> int:
                          validate=not args.no_val, progress=not args.no_progress)
     if args.resume:
         clash = [name for name, given in (("--config", args.config), ("--out", args.out), ("--set", args.overrides),
-                                          ("--epochs", args.epochs), ("--max-steps", args.max_steps)) if given]
+                                          ("--epochs", args.epochs), ("--max-steps", args.max_steps),
+                                          ("--skip-bad-frames", args.skip_bad_frames)) if given]
         if clash:
             raise MvfanError(f"--resume continues a run with its own config and schedule; {', '.join(clash)} cannot be combined with it")
         summary = train(None, Path(args.resume), options, resume=True)
@@ -72,6 +75,8 @@ def run_train(args: argparse.Namespace) -> int:
             overrides.append(f"train.epochs={args.epochs}")
         if args.max_steps is not None:
             overrides.append(f"train.max_steps={args.max_steps}")
+        if args.skip_bad_frames:
+            overrides.append("train.skip_bad_frames=true")
         cfg = load_config(args.config, overrides)
         summary = train(cfg, Path(args.out), options, overwrite=args.overwrite)
     if not summary.is_main:
@@ -79,7 +84,8 @@ def run_train(args: argparse.Namespace) -> int:
     if summary.final is not None:
         print(format_result(summary.final))
     best = f"; best {summary.best['metric']} = {summary.best['value']:.2f} at step {summary.best['step']}" if summary.best else ""
-    print(f"{summary.run_dir}: {summary.steps} of {summary.total_steps} steps in {summary.wall_s:.0f} s{best}")
+    skipped = f"; {summary.skipped_steps} steps skipped (non-finite loss or gradient)" if summary.skipped_steps else ""
+    print(f"{summary.run_dir}: {summary.steps} of {summary.total_steps} steps in {summary.wall_s:.0f} s{best}{skipped}")
     return 130 if summary.interrupted else 0
 
 

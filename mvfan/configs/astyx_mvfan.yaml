@@ -119,3 +119,10 @@ train:
   # Validation figure that picks checkpoints/best.pt; empty: the dataset's headline
   # (VoD entire_area.mAP.3d.r11, Astyx moderate.Car.3d.r11).
   best_metric: ""
+  # Frames the start-up check finds unusable (listed twice, files missing or unreadable): false stops
+  # with the list, true trains and validates on the other frames (mvfan train --skip-bad-frames).
+  # Frames without points or labels are legitimate radar data and always take part.
+  skip_bad_frames: false
+  # Steps with a non-finite loss or gradient skip their update; stop (checkpoint saved) after this
+  # many in a row (0: never stop).
+  max_nonfinite_steps: 20

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import re
+from contextlib import contextmanager
+from contextvars import ContextVar
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, List, Optional, Sequence, Tuple
+from typing import Callable, Dict, Iterable, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -17,23 +20,70 @@ Transform = Callable[[Frame, np.random.Generator], Frame]
 _FRAME_ID = re.compile(r"^[A-Za-z0-9_\-]+$")
 
 
+@dataclass
+class SplitIndexProblems:
+    """What is wrong with a split's index, recorded (by :func:`collect_split_problems`) instead of raised.
+
+    Attributes:
+        split_file: the split list that was read.
+        listed: ids on its lines, repeats included.
+        duplicates: ``(frame id, line, line of its first listing)`` of every repeated listing (left out of the ids).
+        missing: ``(frame id, line, what is missing)`` of every frame whose files are not all there.
+    """
+
+    split_file: str = ""
+    listed: int = 0
+    duplicates: List[Tuple[str, int, int]] = field(default_factory=list)
+    missing: List[Tuple[str, int, str]] = field(default_factory=list)
+    lines: Dict[str, int] = field(default_factory=dict)
+
+
+_COLLECTING: ContextVar[Optional[SplitIndexProblems]] = ContextVar("mvfan_split_problems", default=None)
+
+
+@contextmanager
+def collect_split_problems() -> Iterator[SplitIndexProblems]:
+    """Within this block a dataset constructor records repeated ids and incomplete frames in the yielded
+    object instead of raising at the first one (the start-up check of `mvfan train` reports them all).
+
+    Repeated listings are left out of the dataset's ids; incomplete frames stay in them until the
+    caller drops them (:meth:`RadarDataset.drop_frames`). Build one dataset per block.
+    """
+    problems = SplitIndexProblems()
+    token = _COLLECTING.set(problems)
+    try:
+        yield problems
+    finally:
+        _COLLECTING.reset(token)
+
+
 def read_split_file(path: PathLike) -> List[str]:
     """Frame ids of an ImageSets list, one a line (blank lines skipped).
 
-    Raises DataFormatError for ids that are not plain names or that appear twice.
+    Raises DataFormatError for ids that are not plain names or that appear twice (inside
+    :func:`collect_split_problems`, repeats are recorded and left out instead).
     """
+    collecting = _COLLECTING.get()
     ids: List[str] = []
-    seen = {}
+    seen: Dict[str, int] = {}
     for number, raw in enumerate(read_text(path).splitlines(), start=1):
         token = raw.strip()
         if not token:
             continue
         if not _FRAME_ID.match(token):
             raise DataFormatError(path, f"expected one frame id (letters, digits, '_' or '-') a line, got {token[:40]!r}", line=number)
+        if collecting is not None:
+            collecting.listed += 1
         if token in seen:
-            raise DataFormatError(path, f"frame id {token!r} listed twice (first on line {seen[token]})", line=number)
+            if collecting is None:
+                raise DataFormatError(path, f"frame id {token!r} listed twice (first on line {seen[token]})", line=number)
+            collecting.duplicates.append((token, number, seen[token]))
+            continue
         seen[token] = number
         ids.append(token)
+    if collecting is not None:
+        collecting.split_file = str(path)
+        collecting.lines.update(seen)
     return ids
 
 
@@ -41,11 +91,18 @@ def check_split_frames(split_file: PathLike, ids: Sequence[str], present: Callab
     """Raise one DataFormatError naming the split file, line and id of the first frame whose files are missing.
 
     ``present(id)`` returns None when the frame is complete, else a description of what is missing.
+    Inside :func:`collect_split_problems` every incomplete frame is recorded instead.
     """
     missing = [(i, problem) for i, problem in ((i, present(i)) for i in ids) if problem]
+    collecting = _COLLECTING.get()
+    if collecting is not None:
+        collecting.missing.extend((i, collecting.lines.get(i, 0), problem) for i, problem in missing)
+        return
     if missing:
         first_id, problem = missing[0]
-        line = list(ids).index(first_id) + 1
+        # The id's line in the file (blank lines count), found again only on this error path.
+        lines = [n for n, raw in enumerate(read_text(split_file).splitlines(), start=1) if raw.strip() == first_id]
+        line = lines[0] if lines else None
         more = f" ({len(missing)} of {len(ids)} frames are incomplete)" if len(missing) > 1 else ""
         raise DataFormatError(split_file, f"frame {first_id!r}: {problem}{more}", line=line)
 
@@ -125,6 +182,11 @@ class RadarDataset(torch.utils.data.Dataset):
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
+
+    def drop_frames(self, frame_ids: Iterable[str]) -> None:
+        """Leave these frames out (the start-up check found them unusable); the rest keep their order."""
+        dropped = set(frame_ids)
+        self.frame_ids = tuple(f for f in self.frame_ids if f not in dropped)
 
     def load_frame(self, frame_id: str) -> Frame:  # pragma: no cover - abstract
         raise NotImplementedError

@@ -1,16 +1,17 @@
-"""Summaries of a dataset split or of one frame, for `mvfan inspect`."""
+"""Summaries of a dataset split or of one frame, for `mvfan inspect`, and the start-up check of `mvfan train`."""
 
 from __future__ import annotations
 
 from collections import Counter
-from typing import Any, Dict, List, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
 from mvfan.data.astyx import AstyxDataset
-from mvfan.data.dataset import RadarDataset
+from mvfan.data.dataset import RadarDataset, SplitIndexProblems
 from mvfan.data.transforms import points_in_range
 from mvfan.data.vod import VodDataset, camera_view_mask
 from mvfan.errors import MvfanError
@@ -30,12 +31,27 @@ def open_dataset(dataset: str, root: str, split: str, num_scans: int = 1) -> Rad
     raise MvfanError(f"--dataset: expected 'vod' or 'astyx', got {dataset!r}")
 
 
-def detection_mask(ds: RadarDataset, frame: Frame, point_range_m: Sequence[float]) -> np.ndarray:
-    """Points the detector sees: inside the range and, for VoD, inside the camera view."""
+def detection_mask(ds: RadarDataset, frame: Frame, point_range_m: Sequence[float], camera_view: Optional[bool] = None) -> np.ndarray:
+    """Points the detector sees: inside the range and, for VoD, inside the camera view.
+
+    ``camera_view``: apply the camera-view filter (default: for VoD, whose configs use it); False
+    for frames a loader has filtered already.
+    """
     mask = points_in_range(frame.points[:, :3], point_range_m).numpy()
-    if isinstance(ds, VodDataset):
+    if isinstance(ds, VodDataset) if camera_view is None else camera_view:
         mask &= camera_view_mask(frame.points[:, :3].numpy(), ds.load_calib(frame.frame_id))
     return mask
+
+
+class FrameCounts(NamedTuple):
+    num_points: int
+    points_in_range: int
+    num_boxes: int
+
+
+def frame_counts(ds: RadarDataset, frame: Frame, point_range_m: Sequence[float], camera_view: Optional[bool] = None) -> FrameCounts:
+    """Points, points the detector sees (:func:`detection_mask`) and labelled objects of a frame."""
+    return FrameCounts(frame.num_points, int(detection_mask(ds, frame, point_range_m, camera_view).sum()), len(frame.boxes))
 
 
 def _stats(values: Sequence[float]) -> Dict[str, float]:
@@ -88,14 +104,15 @@ def summarize_split(ds: RadarDataset, point_range_m: Sequence[float], progress: 
     features = _FeatureStats()
     for i in tqdm(range(len(ds)), desc=f"inspect {ds.split}", unit="frame", disable=not progress, leave=False):
         frame = ds[i]
-        counts.append(frame.num_points)
+        n = frame_counts(ds, frame, point_range_m)
+        counts.append(n.num_points)
         features.add(frame)
-        in_range.append(int(detection_mask(ds, frame, point_range_m).sum()))
+        in_range.append(n.points_in_range)
         per_class.update(frame.class_names)
         occlusion.update(frame.occlusion.tolist())
-        if frame.num_points == 0:
+        if n.num_points == 0:
             no_points.append(frame.frame_id)
-        if len(frame.boxes) == 0:
+        if n.num_boxes == 0:
             no_labels.append(frame.frame_id)
         if len(frame.boxes):
             inside = frame.boxes.points_in_boxes(frame.points[:, :3]).any(dim=0)
@@ -171,3 +188,108 @@ def format_frame(d: Dict[str, Any], max_points: int = 20) -> str:
     lines.append(f"points ({len(shown)} of {d['num_points']} shown; --json prints all):")
     lines += ["  " + " ".join(f"{v:9.3f}" for v in row) for row in shown]
     return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- the start-up check of `mvfan train`
+
+
+class SplitCheckError(MvfanError):
+    """The start-up check found frames of a split that training cannot use (the message lists them)."""
+
+
+@dataclass
+class SplitCheck:
+    """What the start-up check found in one split.
+
+    Errors (the frames cannot be used; ``train.skip_bad_frames`` leaves them out): ids listed twice,
+    frames with missing files, frames whose files do not read. Warnings (legitimate in radar data;
+    the frames take part): frames without any point in the detection range, frames without labels.
+    Each list holds ``(frame id, detail)`` pairs.
+    """
+
+    split: str
+    split_file: str
+    listed: int
+    point_range_m: Tuple[float, ...]
+    duplicates: List[Tuple[str, str]] = field(default_factory=list)
+    missing: List[Tuple[str, str]] = field(default_factory=list)
+    unreadable: List[Tuple[str, str]] = field(default_factory=list)
+    without_points: List[str] = field(default_factory=list)
+    without_points_in_range: List[str] = field(default_factory=list)
+    without_labels: List[str] = field(default_factory=list)
+
+    @property
+    def bad_frames(self) -> List[str]:
+        """Frames to leave out (a repeated listing is left out already; its first listing is used)."""
+        return [f for f, _ in self.missing + self.unreadable]
+
+    @property
+    def has_errors(self) -> bool:
+        return bool(self.duplicates or self.missing or self.unreadable)
+
+    def _errors(self) -> List[Tuple[str, List[Tuple[str, str]]]]:
+        return [(what, items) for what, items in (("listed twice", self.duplicates), ("with missing files", self.missing),
+                                                  ("unreadable", self.unreadable)) if items]
+
+    def format_errors(self) -> str:
+        """The error the run stops with: count and first examples of each kind."""
+        bad = len(self.duplicates) + len(self.bad_frames)
+        lines = [f"split {self.split!r} ({self.split_file}): {bad} of {self.listed} listed frames cannot be used:"]
+        for what, items in self._errors():
+            examples = "; ".join(f"{f} ({detail})" for f, detail in items[:EXAMPLES])
+            lines.append(f"  {len(items)} {what}: {examples}{'; ...' if len(items) > EXAMPLES else ''}")
+        lines.append(f"fix the split list or the files, or set train.skip_bad_frames=true (mvfan train --skip-bad-frames) "
+                     f"to train on the {self.listed - bad} others")
+        return "\n".join(lines)
+
+    def format_skipped(self) -> str:
+        parts = [f"{len(items)} {what} ({_examples([f for f, _ in items])})" for what, items in self._errors()]
+        bad = len(self.duplicates) + len(self.bad_frames)
+        return (f"split {self.split!r}: left out {bad} of {self.listed} listed frames (train.skip_bad_frames): "
+                f"{', '.join(parts)}; {self.listed - bad} frames remain")
+
+    def format_warnings(self) -> Optional[str]:
+        """One line about frames without points in range or without labels; None when there are none."""
+        parts = []
+        if self.without_points_in_range:
+            empty = f"; {len(self.without_points)} of them without any point" if self.without_points else ""
+            parts.append(f"{len(self.without_points_in_range)} without points in the range {list(self.point_range_m)} "
+                         f"({_examples(self.without_points_in_range)}{empty})")
+        if self.without_labels:
+            parts.append(f"{len(self.without_labels)} without labels ({_examples(self.without_labels)})")
+        if not parts:
+            return None
+        return f"split {self.split!r}: {'; '.join(parts)}; they take part as they are (radar frames may hold no object or no return)"
+
+
+def _examples(ids: Sequence[str]) -> str:
+    return "e.g. " + ", ".join(ids[:EXAMPLES]) + (", ..." if len(ids) > EXAMPLES else "")
+
+
+def check_split(ds: RadarDataset, index: SplitIndexProblems, point_range_m: Sequence[float], progress: bool = False) -> SplitCheck:
+    """Read every frame of ``ds`` once and sort out what cannot be used from what is merely empty.
+
+    ``index`` holds what the constructor recorded (built inside
+    :func:`mvfan.data.dataset.collect_split_problems`). Frames are loaded without transforms; a
+    loader's own filter (VoD's camera view) applies, as in training.
+    """
+    check = SplitCheck(ds.split, index.split_file, index.listed, tuple(point_range_m),
+                       duplicates=[(f, f"line {line}, first on line {first}") for f, line, first in index.duplicates],
+                       missing=[(f, problem) for f, _, problem in index.missing])
+    missing = {f for f, _ in check.missing}
+    for frame_id in tqdm(ds.frame_ids, desc=f"check {ds.split}", unit="frame", disable=not progress, leave=False):
+        if frame_id in missing:
+            continue
+        try:
+            frame = ds.load_frame(frame_id)
+        except MvfanError as err:
+            check.unreadable.append((frame_id, str(err)))
+            continue
+        n = frame_counts(ds, frame, point_range_m, camera_view=False)
+        if n.num_points == 0:
+            check.without_points.append(frame_id)
+        if n.points_in_range == 0:
+            check.without_points_in_range.append(frame_id)
+        if n.num_boxes == 0:
+            check.without_labels.append(frame_id)
+    return check

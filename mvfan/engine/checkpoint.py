@@ -20,16 +20,18 @@ import pickle
 import random
 import zipfile
 from pathlib import Path
-from typing import Any, Dict, Optional, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 import torch
 
 from mvfan import __version__
 from mvfan.config import Config, config_from_dict
+from mvfan.engine.runtime import kill_point
 from mvfan.errors import MvfanError, PathLike
 
-__all__ = ["CheckpointError", "capture_rng", "load_checkpoint", "load_model", "restore_rng", "save_checkpoint"]
+__all__ = ["CheckpointError", "capture_rng", "load_checkpoint", "load_model", "remove_stale_temporaries", "restore_rng",
+           "save_checkpoint"]
 
 FORMAT = "mvfan-checkpoint"
 VERSION = 1
@@ -48,6 +50,7 @@ def save_checkpoint(path: PathLike, state: Dict[str, Any]) -> Path:
     try:
         with open(tmp, "wb") as fh:
             torch.save(payload, fh)
+            kill_point("checkpoint")  # a test hook; the file may still lack its buffered tail here
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
@@ -59,6 +62,19 @@ def save_checkpoint(path: PathLike, state: Dict[str, Any]) -> Path:
         raise
     _fsync_dir(path.parent)
     return path
+
+
+def remove_stale_temporaries(folder: PathLike) -> List[Path]:
+    """Delete the temporary files (``.NAME.tmp-PID``) that a process killed inside :func:`save_checkpoint` left in ``folder``.
+
+    Call it only when no other process writes checkpoints there (a run resuming or starting).
+    """
+    removed = []
+    for path in sorted(Path(folder).glob(".*.tmp-*")):
+        if path.is_file():
+            path.unlink(missing_ok=True)
+            removed.append(path)
+    return removed
 
 
 def _fsync_dir(folder: Path) -> None:

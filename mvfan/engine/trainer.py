@@ -12,6 +12,11 @@ A run lives in one folder::
 Every random choice is a function of ``train.seed``: the initial weights, the frame order of each
 epoch (engine/sampler.py) and the augmentations (seeded per frame and epoch by the dataset). A
 run resumed from ``last.pt`` therefore ends with the parameters of an uninterrupted one.
+
+Before training, every frame of both splits is read once (data/inspect.py ``check_split``): frames
+that cannot be used stop the run with one summary, or are left out with ``train.skip_bad_frames``.
+A step whose loss or gradient is not finite changes nothing (no update, BatchNorm statistics put
+back) and is counted; ``train.max_nonfinite_steps`` of them in a row stop the run, saved.
 """
 
 from __future__ import annotations
@@ -30,14 +35,14 @@ import torch
 from tqdm import tqdm
 
 from mvfan.config import Config, config_to_dict, dump_config
-from mvfan.data.build import build_dataset
+from mvfan.data.build import build_checked_dataset
 from mvfan.data.collate import collate
 from mvfan.engine import checkpoint as ckpt
 from mvfan.engine.distributed import DistContext, mean_over_ranks, setup, teardown
 from mvfan.engine.inference import predict_dataset
 from mvfan.engine.logging import MetricsLogger
 from mvfan.engine.precision import autocast, check_precision, make_grad_scaler
-from mvfan.engine.runtime import StopFlag, deterministic_on_cpu
+from mvfan.engine.runtime import NonFiniteSteps, StopFlag, deterministic_on_cpu, kill_point, snapshot_batchnorm
 from mvfan.engine.sampler import TrainBatchSampler, steps_per_epoch
 from mvfan.errors import MvfanError
 from mvfan.eval.protocol import HEADLINE_METRIC, ProtocolResult, metric_at
@@ -46,9 +51,13 @@ from mvfan.model import build_model
 from mvfan.model.multiview import MultiScaleResNet
 from mvfan.model.norm import recompute_batchnorm_stats
 
-__all__ = ["RunOptions", "TrainSummary", "Trainer", "train"]
+__all__ = ["NonFiniteStepsError", "RunOptions", "TrainSummary", "Trainer", "train"]
 
 RUN_ARTEFACTS = ("checkpoints", "tensorboard", "eval", "metrics.jsonl", "config.yaml")
+
+
+class NonFiniteStepsError(MvfanError):
+    """Too many optimizer steps in a row had a non-finite loss or gradient (``train.max_nonfinite_steps``)."""
 
 
 @dataclass(frozen=True)
@@ -90,7 +99,10 @@ def prepare_run_dir(run_dir: Path, overwrite: bool) -> None:
     if (run_dir / "checkpoints" / "last.pt").exists() and not overwrite:
         raise MvfanError(f"--out {run_dir}: holds a run already; `mvfan train --resume {run_dir}` continues it, "
                          f"--overwrite starts it afresh")
-    if overwrite:
+    if (run_dir / "checkpoints" / "best.pt").exists() and not overwrite:
+        raise MvfanError(f"--out {run_dir}: holds checkpoints/best.pt but no last.pt (not resumable); --overwrite starts afresh")
+    # Without last.pt, what is there is the log of a run killed before its first checkpoint: it goes too.
+    if overwrite or any((run_dir / name).exists() for name in RUN_ARTEFACTS):
         for name in RUN_ARTEFACTS:
             path = run_dir / name
             if path.is_dir():
@@ -109,9 +121,7 @@ class Trainer:
         t = cfg.train
         self.device = ctx.device
         check_precision(t.precision, self.device)
-        root = options.data_root or cfg.data.root
-        self.train_ds = build_dataset(cfg, cfg.data.train_split, train=True, root=root, seed=t.seed)
-        self.val_ds = build_dataset(cfg, cfg.data.val_split, train=False, root=root) if options.validate else None
+        self.train_ds, self.val_ds = self._checked_datasets(options.data_root or cfg.data.root)
         self.num_workers = t.num_workers if options.num_workers is None else options.num_workers
         self.micro = t.micro_batch_size or t.batch_size // ctx.world_size
         self.steps_per_epoch = steps_per_epoch(len(self.train_ds), t.batch_size)
@@ -134,7 +144,8 @@ class Trainer:
             final_div_factor=t.final_div_factor, base_momentum=t.momentum_range[0], max_momentum=t.momentum_range[1],
         )
         self.scaler = make_grad_scaler(t.precision, self.device)
-        self.step = self.epoch = self.step_in_epoch = self.skipped_steps = 0
+        self.step = self.epoch = self.step_in_epoch = self.saved_step = 0
+        self.nonfinite = NonFiniteSteps(t.max_nonfinite_steps)
         self.best: Optional[Dict[str, Any]] = None
         self.elapsed_before = 0.0
         self.pending_validation = False  # saved just before a validation that has not finished
@@ -145,6 +156,23 @@ class Trainer:
                                     drop_val_at=self.step if self.pending_validation else None)
 
     # ------------------------------------------------------------------ state
+
+    def _checked_datasets(self, root: Optional[str]):
+        """The train and val datasets after the start-up check (errors raised or, when asked, skipped; warnings printed)."""
+        t, ctx = self.cfg.train, self.ctx
+        progress = self.options.progress and ctx.is_main and sys.stderr.isatty()
+        splits = [(self.cfg.data.train_split, True)] + ([(self.cfg.data.val_split, False)] if self.options.validate else [])
+        built = [build_checked_dataset(self.cfg, split, train=train, root=root, seed=t.seed if train else 0,
+                                       skip_bad_frames=t.skip_bad_frames, progress=progress) for split, train in splits]
+        self.dropped_frames = {kind: sorted({f for f, _ in check.duplicates} | set(check.bad_frames))
+                               for kind, (_, check) in zip(("train", "val"), built)}
+        for ds, check in built:
+            lines = [check.format_skipped() if check.has_errors else None, check.format_warnings()]
+            for line in filter(None, lines if ctx.is_main else []):
+                print(f"mvfan train: {line}", file=sys.stderr)
+            if len(ds) == 0:
+                raise MvfanError(f"split {check.split!r} ({check.split_file}): no usable frame left")
+        return built[0][0], (built[1][0] if len(built) > 1 else None)
 
     def _wrap(self, model: torch.nn.Module) -> torch.nn.Module:
         if not self.ctx.distributed:
@@ -169,7 +197,13 @@ class Trainer:
         if self.scaler is not None and state.get("scaler"):
             self.scaler.load_state_dict(state["scaler"])
         self.step, self.epoch, self.step_in_epoch = int(state["step"]), int(state["epoch"]), int(state["step_in_epoch"])
-        self.skipped_steps = int(state.get("skipped_steps", 0))
+        self.nonfinite.total = int(state.get("skipped_steps", 0))
+        self.nonfinite.streak = int(state.get("nonfinite_streak", 0))
+        self.saved_step = self.step
+        if state.get("dropped_frames", {}).get("train", []) != self.dropped_frames["train"]:
+            raise MvfanError(f"the start-up check now leaves out training frames {self.dropped_frames['train'][:5]} but the "
+                             f"checkpoint's run left out {state.get('dropped_frames', {}).get('train', [])[:5]}: the training "
+                             "split's files changed since it was written, so the run cannot continue exactly")
         self.best = state.get("best")
         self.elapsed_before = float(state.get("elapsed_s", 0.0))
         self.pending_validation = bool(state.get("pending_validation", False))
@@ -180,17 +214,24 @@ class Trainer:
             "config": config_to_dict(self.cfg), "model": ckpt.model_state(self.model), "step": self.step,
             "epoch": self.epoch, "step_in_epoch": self.step_in_epoch, "total_steps": self.total_steps,
             "best": self.best, "elapsed_s": elapsed, "validate": self.options.validate,
-            "pending_validation": self.pending_validation,
+            "pending_validation": self.pending_validation, "dropped_frames": self.dropped_frames,
         }
         if full:
             state.update(optimizer=self.optimizer.state_dict(), scheduler=self.scheduler.state_dict(),
                          scaler=None if self.scaler is None else self.scaler.state_dict(), rng=ckpt.capture_rng(),
-                         skipped_steps=self.skipped_steps)
+                         skipped_steps=self.nonfinite.total, nonfinite_streak=self.nonfinite.streak)
         return state
 
     def save_last(self, elapsed: float) -> None:
-        if self.ctx.is_main:
-            ckpt.save_checkpoint(self.run_dir / "checkpoints" / "last.pt", self._state(True, elapsed))
+        """Write last.pt, unless the model holds non-finite values: then the previous last.pt (a good state) stays."""
+        if not self.ctx.is_main:
+            return
+        if not all(bool(torch.isfinite(v).all()) for v in self.model.state_dict().values() if v.is_floating_point()):
+            tqdm.write(f"mvfan train: step {self.step}: the model holds non-finite values; checkpoints/last.pt is not "
+                       f"overwritten and keeps step {self.saved_step}", file=sys.stderr)
+            return
+        ckpt.save_checkpoint(self.run_dir / "checkpoints" / "last.pt", self._state(True, elapsed))
+        self.saved_step = self.step
 
     # ------------------------------------------------------------------ steps
 
@@ -210,6 +251,7 @@ class Trainer:
         inner = self.model
         self.ddp.train()
         self.optimizer.zero_grad(set_to_none=True)
+        restore_batchnorm = snapshot_batchnorm(inner)
         n = len(micro_batches)
         sums: Dict[str, float] = {}
         for j, batch in enumerate(micro_batches):
@@ -223,29 +265,49 @@ class Trainer:
                 (self.scaler.scale(scaled) if self.scaler is not None else scaled).backward()
             for key, value in losses.as_dict().items():
                 sums[key] = sums.get(key, 0.0) + value / n
+        kill_point("step")
         if self.scaler is not None:
             self.scaler.unscale_(self.optimizer)
         params = [p for p in inner.parameters() if p.grad is not None]
         max_norm = t.grad_clip_norm if t.grad_clip_norm > 0 else float("inf")
         grad_norm = float(torch.nn.utils.clip_grad_norm_(params, max_norm)) if params else 0.0
-        if self.scaler is not None:
-            self.scaler.step(self.optimizer)
-            self.scaler.update()
-        elif math.isfinite(grad_norm):
-            self.optimizer.step()
+        loss_finite = all(math.isfinite(v) for v in sums.values())
+        # One decision for all ranks: DDP's gradients agree, but each rank's losses are its own.
+        finite = mean_over_ranks({"finite": float(loss_finite and math.isfinite(grad_norm))}, self.ctx)["finite"] == 1.0
+        if not finite:
+            restore_batchnorm()
+        elif self.scaler is not None:
+            self.scaler.step(self.optimizer)  # the gradients are finite: it steps (it skips only what was caught above)
         else:
-            self.skipped_steps += 1
-            tqdm.write(f"mvfan train: step {self.step + 1}: non-finite gradient norm; the update is skipped "
-                       f"({self.skipped_steps} skipped so far)")
+            self.optimizer.step()
+        if self.scaler is not None:
+            self.scaler.update()  # after an fp16 overflow it lowers its scale, as when it skips the step itself
+        self.nonfinite.record(finite)
+        if not finite and self.ctx.is_main:
+            self._warn_nonfinite(sums, loss_finite, grad_norm)
         self.scheduler.step()
         stats = {f"loss_{k}": v for k, v in sums.items()}
         stats["grad_norm"] = grad_norm if math.isfinite(grad_norm) else -1.0
         return stats
 
+    def _warn_nonfinite(self, losses: Dict[str, float], loss_finite: bool, grad_norm: float) -> None:
+        if not loss_finite:
+            what = "loss " + ", ".join(f"{k} {v}" for k, v in losses.items() if not math.isfinite(v))
+        elif not math.isfinite(grad_norm):
+            what = f"gradient norm {grad_norm}" + (" (fp16 overflow: the gradient scaler lowers its scale)" if self.scaler else "")
+        else:
+            what = "loss or gradient on another rank"
+        limit = self.cfg.train.max_nonfinite_steps
+        tqdm.write(f"mvfan train: step {self.step + 1}: non-finite {what}; the update is skipped ({self.nonfinite.total} "
+                   f"skipped so far, {self.nonfinite.streak} in a row{f'; the run stops at {limit}' if limit else ''})",
+                   file=sys.stderr)
+
     def _record(self, stats: Dict[str, float], frames_per_s: float, elapsed: float) -> Dict[str, Any]:
-        loss = {k[len("loss_"):]: v for k, v in stats.items() if k.startswith("loss_")}
+        # A skipped step's non-finite losses are written as null (JSON has no NaN).
+        loss = {k[len("loss_"):]: v if math.isfinite(v) else None for k, v in stats.items() if k.startswith("loss_")}
         return {"kind": "train", "step": self.step, "epoch": self.epoch, "lr": self.scheduler.get_last_lr()[0],
-                "loss": loss, "grad_norm": stats["grad_norm"], "frames_per_s": frames_per_s, "time_s": round(elapsed, 3)}
+                "loss": loss, "grad_norm": stats["grad_norm"], "skipped_steps": self.nonfinite.total,
+                "frames_per_s": frames_per_s, "time_s": round(elapsed, 3)}
 
     # ------------------------------------------------------------------ validation
 
@@ -277,6 +339,7 @@ class Trainer:
                                precision=self.cfg.train.precision, ctx=self.ctx, num_workers=self.num_workers,
                                # A bar nested in the training bar is only readable on a terminal.
                                progress=self.options.progress and self.ctx.is_main and sys.stderr.isatty(), desc="validate")
+        kill_point("validation")
         if not self.ctx.is_main:
             return None
         result = evaluate_detections(self.val_ds, dets)
@@ -314,7 +377,7 @@ class Trainer:
         if self.step >= self.total_steps and not self.pending_validation:
             if self.ctx.is_main:
                 print(f"mvfan train: {self.run_dir} finished all {self.total_steps} steps already; nothing to resume")
-            return TrainSummary(self.run_dir, self.step, self.total_steps, self.best, None, self.elapsed_before, self.skipped_steps,
+            return TrainSummary(self.run_dir, self.step, self.total_steps, self.best, None, self.elapsed_before, self.nonfinite.total,
                                 is_main=self.ctx.is_main)
         start = time.perf_counter()
         elapsed = lambda: self.elapsed_before + time.perf_counter() - start  # noqa: E731
@@ -341,9 +404,12 @@ class Trainer:
                         fps = t.batch_size / max(time.perf_counter() - tick, 1e-9)
                         if self.step % t.log_every_steps == 0 or self.step == self.total_steps:
                             self.logger.log(self._record(stats, fps, elapsed()))
+                        skipped = {"skipped": self.nonfinite.total} if self.nonfinite.total else {}
                         bar.set_postfix(loss=f"{stats['loss_total']:.3f}", lr=f"{self.scheduler.get_last_lr()[0]:.2e}",
-                                        epoch=self.epoch + 1, refresh=False)
+                                        epoch=self.epoch + 1, **skipped, refresh=False)
                         bar.update(1)
+                        if self.nonfinite.exhausted:
+                            self._stop_nonfinite(elapsed())
                         if stats["stop"] > 0:
                             interrupted = True
                             break
@@ -370,8 +436,19 @@ class Trainer:
         if interrupted and self.ctx.is_main:
             print(f"mvfan train: stopped at step {self.step} of {self.total_steps}; the checkpoint is saved: "
                   f"`mvfan train --resume {self.run_dir}` continues the run")
-        return TrainSummary(self.run_dir, self.step, self.total_steps, self.best, final, elapsed(), self.skipped_steps, interrupted,
+        return TrainSummary(self.run_dir, self.step, self.total_steps, self.best, final, elapsed(), self.nonfinite.total, interrupted,
                             is_main=self.ctx.is_main)
+
+    def _stop_nonfinite(self, elapsed: float) -> None:
+        """Save (skipped steps changed no parameter, so this is the last good state) and stop the run."""
+        self.save_last(elapsed)
+        n = self.nonfinite.streak
+        raise NonFiniteStepsError(
+            f"step {self.step}: {n} optimizer steps in a row had a non-finite loss or gradient (train.max_nonfinite_steps "
+            f"= {self.cfg.train.max_nonfinite_steps}); the run stops. {self.run_dir / 'checkpoints' / 'last.pt'} holds step "
+            f"{self.saved_step} with finite parameters (the last update was at step {self.step - n}); `mvfan train --resume "
+            f"{self.run_dir}` continues from it and goes on counting. Usual causes: a frame that breaks the model, too high "
+            "a train.lr, fp16 overflow (train.precision=bf16 or fp32)")
 
 
 def _eval_path(run_dir: Path, step: int) -> Path:
@@ -396,6 +473,8 @@ def train(cfg: Optional[Config], run_dir: Path, options: RunOptions = RunOptions
                 raise MvfanError(f"--resume {run_dir}: no checkpoints/last.pt there (is it a run folder?)")
             state = ckpt.load_checkpoint(path)
             cfg = ckpt.checkpoint_config(state, path)
+            if ctx.is_main:  # a kill inside save_checkpoint leaves its temporary file
+                ckpt.remove_stale_temporaries(path.parent)
             # A run started with --no-val stays without validation when resumed.
             options = dataclasses.replace(options, validate=options.validate and bool(state.get("validate", True)))
         elif ctx.is_main:
