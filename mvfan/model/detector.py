@@ -16,6 +16,7 @@ and :meth:`MVFAN.decode` are separate calls. Nothing is stored on ``self`` betwe
 from __future__ import annotations
 
 from dataclasses import dataclass
+import contextlib
 from typing import Dict, List, Mapping, Optional, Sequence, Tuple
 
 import torch
@@ -133,6 +134,9 @@ class MVFAN(nn.Module):
         self.matched_iou, self.unmatched_iou = tuple(matched_iou), tuple(unmatched_iou)
         self.head_loss, self.weight_ax = head_loss, weight_ax
         self.decode_kwargs = dict(decode or {})
+        # Run the Positional Map and the radar backbone in fp32 under autocast (set by
+        # optimize_for_inference; training keeps autocast everywhere).
+        self.fp32_point_ops = False
         self._anchor_cache: Dict[Tuple[Tuple[int, int], str], Tuple[Tensor, Tensor]] = {}
 
     def use_channels_last(self, device: torch.device) -> bool:
@@ -179,11 +183,21 @@ class MVFAN(nn.Module):
             cyl = self.cyl_view(xyz, features, offsets)
             m0 = torch.cat([cyl.point_features, bev.point_features], dim=1)  # (N, 128)
             if self.pos_map is not None:
-                pm = self.pos_map(xyz, m0, offsets)
+                with self._point_precision(xyz.device):
+                    pm = self.pos_map(xyz, m0.float() if self.fp32_point_ops else m0, offsets)
                 m0, aux_logits = pm.features, pm.aux_logits  # (N, 128), (N, 2)
         else:
             m0 = pillar_to_points(bev.pillar_features, bev.pillars)  # (N, 64)
-        x = self.radar_backbone(m0, xyz, radar, offsets) if self.radar_backbone is not None else m0  # (N, d0)
+        if self.radar_backbone is not None:
+            with self._point_precision(xyz.device):
+                x = self.radar_backbone(m0.float() if self.fp32_point_ops else m0, xyz, radar, offsets)  # (N, d0)
+        else:
+            x = m0  # (N, d0)
+        low = _autocast_dtype(xyz.device)
+        if self.fp32_point_ops and low is not None:
+            # The backbone's first conv casts its input to the autocast dtype anyway; casting before
+            # the scatter gives the same canvas at half the memory (the max commutes with rounding).
+            x = x.to(low)
         if self.multi_view or self.radar_assisted:
             pillar_x = scatter_max(x, bev.pillars.point_pillar, bev.pillars.num_pillars)  # (P, d0)
             canvas = scatter_to_canvas(pillar_x, bev.pillars, self.backbone.channels_last)  # (B, d0, nx, ny)
@@ -197,6 +211,11 @@ class MVFAN(nn.Module):
         head = self.head(feature)
         anchors, anchor_classes = self._anchors(tuple(feature.shape[-2:]), feature.device)  # (A, 7), (A,)
         return ModelOutput(head, anchors, anchor_classes, aux_logits, xyz, offsets)
+
+    def _point_precision(self, device: torch.device):
+        """fp32 for the point-wise networks (Positional Map, radar backbone) when ``fp32_point_ops``:
+        on a few thousand points autocast's casts cost more than bf16 saves (measured in `mvfan bench`)."""
+        return torch.autocast(device_type=device.type, enabled=False) if self.fp32_point_ops else contextlib.nullcontext()
 
     def _anchors(self, hw: Tuple[int, int], device: torch.device) -> Tuple[Tensor, Tensor]:
         """The anchors and their classes for a head map of size ``hw``, computed once per device
@@ -233,6 +252,15 @@ class MVFAN(nn.Module):
     def decode(self, output: ModelOutput, frame_ids: Sequence[str]) -> List[Detections]:
         """Detections per frame (radar frame) from a forward's output."""
         return decode_detections(output.head, output.anchors, frame_ids, self.classes, **self.decode_kwargs)
+
+
+def _autocast_dtype(device: torch.device) -> Optional[torch.dtype]:
+    """The dtype autocast casts to on ``device`` here, or None when autocast is off."""
+    if hasattr(torch, "get_autocast_dtype"):  # torch >= 2.4
+        return torch.get_autocast_dtype(device.type) if torch.is_autocast_enabled(device.type) else None
+    if device.type == "cpu":
+        return torch.get_autocast_cpu_dtype() if torch.is_autocast_cpu_enabled() else None
+    return torch.get_autocast_gpu_dtype() if torch.is_autocast_enabled() else None
 
 
 def foreground_mask(xyz: Tensor, offsets: Tensor, batch: Batch) -> Tensor:

@@ -9,7 +9,10 @@ computes in evaluation, faster:
 * the 2D networks (view ResNets, BEV backbone, anchor head) run in the channels_last layout with
   their weights stored channels_last, so oneDNN / cuDNN need no layout conversions per call;
 * with ``precision="bf16"`` the 2D networks' weights are stored in bf16 once, instead of being
-  cast by autocast on every forward, and the forward runs under bf16 autocast.
+  cast by autocast on every forward, and the forward runs under bf16 autocast, except the
+  Positional Map and the radar backbone, which run in fp32: on this CPU bf16 autocast made them
+  slower at every size measured, from a VoD frame (radar backbone 30 ms in bf16, 11 ms in fp32)
+  to 10k points (2.03 s against 1.98 s); see benchmarks/RESULTS.md.
 
 The view ResNets evaluate only the bounding box of each frame's pillars in evaluation mode
 (:meth:`mvfan.model.multiview.MultiScaleResNet.pillar_stage_features`), the decoder decodes only
@@ -29,10 +32,9 @@ import torch
 from torch import nn
 
 from mvfan.engine.precision import autocast
-from mvfan.model.anchor_head import AnchorHead
 from mvfan.model.bev_backbone import BevBackbone
 from mvfan.model.detector import MVFAN, ModelOutput
-from mvfan.model.multiview import BasicBlock, MultiScaleResNet
+from mvfan.model.multiview import BasicBlock
 from mvfan.structures import Detections, PointBatch
 
 __all__ = ["InferenceModel", "fold_batchnorm", "optimize_for_inference"]
@@ -124,7 +126,7 @@ class InferenceModel(nn.Module):
 
 
 def optimize_for_inference(model: MVFAN, precision: str = "fp32", *, device: Optional[torch.device] = None,
-                           channels_last: bool = True, fold_bn: bool = True) -> InferenceModel:
+                           channels_last: bool = True, fold_bn: bool = True, point_ops_fp32: bool = True) -> InferenceModel:
     """An optimised evaluation-only copy of ``model`` (the model itself is not changed).
 
     Args:
@@ -134,6 +136,8 @@ def optimize_for_inference(model: MVFAN, precision: str = "fp32", *, device: Opt
         channels_last: run the 2D networks channels_last (skipped on the CPU for view ResNets
             narrower than 16 channels, see multiview.py).
         fold_bn: fold the BatchNorms of the 2D networks into their convolutions.
+        point_ops_fp32: with bf16, run the Positional Map and the radar backbone in fp32 (faster on
+            radar-sized point sets, and closer to the fp32 model).
     """
     if precision not in PRECISIONS:
         raise ValueError(f"optimize_for_inference: precision must be one of {PRECISIONS}, got {precision!r}")
@@ -151,5 +155,6 @@ def optimize_for_inference(model: MVFAN, precision: str = "fp32", *, device: Opt
                 if isinstance(conv, (nn.Conv2d, nn.ConvTranspose2d)):
                     conv.to(torch.bfloat16)
     fast.backbone.channels_last = channels_last
+    fast.fp32_point_ops = precision == "bf16" and point_ops_fp32
     return InferenceModel(fast, precision).eval()
 
