@@ -48,7 +48,6 @@ from mvfan.errors import MvfanError
 from mvfan.eval.protocol import HEADLINE_METRIC, ProtocolResult, metric_at
 from mvfan.eval.run import evaluate_detections
 from mvfan.model import build_model
-from mvfan.model.multiview import MultiScaleResNet
 from mvfan.model.norm import recompute_batchnorm_stats
 
 __all__ = ["NonFiniteStepsError", "RunOptions", "TrainSummary", "Trainer", "train"]
@@ -136,6 +135,9 @@ class Trainer:
 
         torch.manual_seed(t.seed)
         model = build_model(cfg).to(self.device)
+        # The 2D networks run channels_last (weights too, so AdamW's state and DDP's gradient
+        # buckets follow): several times faster bf16 steps with oneDNN, faster with cuDNN.
+        model.use_channels_last(self.device)
         self.model = model
         self.optimizer = torch.optim.AdamW(model.parameters(), lr=t.lr / t.div_factor, weight_decay=t.weight_decay,
                                            betas=(t.momentum_range[1], 0.999))
@@ -177,11 +179,6 @@ class Trainer:
     def _wrap(self, model: torch.nn.Module) -> torch.nn.Module:
         if not self.ctx.distributed:
             return model
-        # Stages that run channels_last produce channels_last weight gradients; DDP's gradient
-        # buckets follow the parameters' layout, so give those weights the same layout.
-        for module in model.modules():
-            if isinstance(module, MultiScaleResNet) and module.uses_channels_last(self.device):
-                module.stages.to(memory_format=torch.channels_last)
         device_ids = [self.device.index] if self.device.type == "cuda" else None
         return torch.nn.parallel.DistributedDataParallel(model, device_ids=device_ids)
 
