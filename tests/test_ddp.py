@@ -29,13 +29,17 @@ def _run(cmd, timeout=300):
 
 @pytest.mark.skipif(not torch.distributed.is_available() or not torch.distributed.is_gloo_available(),
                     reason="this torch build has no gloo backend")
-def test_two_gloo_ranks_match_one_process_with_micro_batches(tmp_path):
+@pytest.mark.parametrize("width", ["tiny", "wide"])
+def test_two_gloo_ranks_match_one_process_with_micro_batches(tmp_path, width):
+    """``wide``: 16-channel networks, which train channels_last (weights and gradients too)."""
     root = tmp_path / "data"
     write_dataset("vod", root, 20, seed=2, progress=False, val_fraction=0.2)  # 16 train frames, 4 val
     ddp, single = tmp_path / "ddp", tmp_path / "single"
-    _run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", str(WORKER), str(root), str(ddp), "0"])
-    _run([sys.executable, str(WORKER), str(root), str(single), "2"])  # batch 4 as 2 micro-batches of 2
-    assert json.loads((ddp / "world.json").read_text()) == {"world_size": 2, "threads": 1}
+    extra = ["wide"] if width == "wide" else []
+    _run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", str(WORKER), str(root), str(ddp), "0",
+          *extra])
+    _run([sys.executable, str(WORKER), str(root), str(single), "2", *extra])  # batch 4 as 2 micro-batches of 2
+    assert json.loads((ddp / "world.json").read_text()) == {"world_size": 2, "threads": 1, "channels_last": width == "wide"}
 
     rank0, rank1 = torch.load(ddp / "rank0.pt", weights_only=True), torch.load(ddp / "rank1.pt", weights_only=True)
     assert all(torch.equal(rank0[k], rank1[k]) for k in rank0)  # parameters and buffers stay identical
