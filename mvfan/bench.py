@@ -152,6 +152,10 @@ def run_worker(job: Dict[str, Any]) -> Dict[str, Any]:
     from mvfan.model import build_model
     from mvfan.model.optimize import optimize_for_inference
 
+    if job["retain_memory"]:
+        from mvfan.engine.memory import retain_freed_memory
+
+        retain_freed_memory()
     if job.get("threads"):
         torch.set_num_threads(int(job["threads"]))
     device = torch.device(job["device"])
@@ -248,6 +252,7 @@ class BenchOptions:
     astyx_root: Optional[str] = None
     astyx_split: Optional[str] = None
     reference: bool = False
+    retain_memory: bool = True
     threads: int = 0
     device: str = "cpu"
     scaling: bool = False
@@ -289,7 +294,8 @@ def run_bench(opts: BenchOptions, log=print) -> Dict[str, Any]:
         roots = _prepare_inputs(Path(tmp), opts)
         for name, r in roots.items():
             log(f"input {name}: {r['source']}")
-        base = dict(frames=opts.frames, warmup=opts.warmup, reference=opts.reference, threads=opts.threads, device=opts.device)
+        base = dict(frames=opts.frames, warmup=opts.warmup, reference=opts.reference, threads=opts.threads, device=opts.device,
+                    retain_memory=opts.retain_memory)
         if opts.scaling:
             keys = [(str(p), m, pr) for p in opts.scaling_points for m in opts.models for pr in opts.precisions]
         else:

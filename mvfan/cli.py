@@ -229,6 +229,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 # Commands that train: their CPU results are made bitwise reproducible (see _reproducible_process).
 _TRAINING_COMMANDS = ("train", "demo")
+# Commands that run models: freed activations are kept for reuse (mvfan/engine/memory.py).
+_MODEL_COMMANDS = ("train", "demo", "predict", "evaluate", "visualize", "bench")
 
 
 def _reproducible_process(argv: Sequence[str]) -> None:
@@ -258,6 +260,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if getattr(args, "run", None) is None:
         parser.print_help()
         return 2
+    if args.command in _MODEL_COMMANDS:
+        from mvfan.engine.memory import retain_freed_memory
+
+        retain_freed_memory()
     try:
         return args.run(args)
     except MvfanError as err:

@@ -31,6 +31,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--astyx-root", help="the Astyx HiRes2019 release (default: ../shared/datasets/astyx_hires2019 when present)")
     p.add_argument("--astyx-split", help="Astyx split list to read (default dev_val when listed, else train)")
     p.add_argument("--reference", action="store_true", help="time the plain model instead of the optimised inference path")
+    p.add_argument("--default-malloc", action="store_true",
+                   help="keep glibc's malloc defaults in the workers instead of retaining freed memory (mvfan/engine/memory.py)")
     p.add_argument("--threads", type=int, default=0, help="torch threads per worker (default: torch's choice)")
     p.add_argument("--device", default="cpu", help="cpu (default), cuda, cuda:1, ...")
     p.add_argument("--scaling", action="store_true", help="latency and peak memory against points per frame (Astyx-like frames)")
@@ -58,6 +60,7 @@ def run(args: argparse.Namespace) -> int:
         inputs=_split_names(args.inputs, INPUTS, "inputs"), models=_split_names(args.models, MODELS, "models"),
         precisions=_split_names(args.precisions, PRECISIONS, "precisions"), frames=args.frames, warmup=args.warmup,
         astyx_root=args.astyx_root, astyx_split=args.astyx_split, reference=args.reference, threads=args.threads,
+        retain_memory=not args.default_malloc,
         device=args.device, scaling=args.scaling, scaling_points=points, progress=not args.no_progress and not args.json,
     )
     log = (lambda msg: print(msg, file=sys.stderr)) if args.json else print
