@@ -31,6 +31,7 @@ import torch
 from mvfan.config import load_config
 from mvfan.data.build import build_dataset
 from mvfan.data.collate import collate
+from mvfan.engine.memory import retain_freed_memory
 from mvfan.engine.precision import autocast
 from mvfan.model import build_model
 from mvfan.sim import write_dataset
@@ -46,6 +47,8 @@ def main() -> None:
     parser.add_argument("--data-root", default=None, help="a real dataset root (default: simulated frames)")
     parser.add_argument("--split", default="train")
     args = parser.parse_args()
+    # As `mvfan train` runs: freed memory kept for reuse (MVFAN_MALLOC=default: glibc's defaults).
+    retained = retain_freed_memory()
 
     cfg = load_config(args.config)
     batch_size = args.batch_size or cfg.train.batch_size
@@ -101,6 +104,7 @@ def main() -> None:
     fps = {k: batch_size / statistics.median(v) for k, v in times.items()}
     shown = "bf16 vs fp32" if args.compare == "precision" else precision
     print(f"config {args.config}, batch {batch_size}, {shown}, {torch.get_num_threads()} threads, "
+          f"freed memory {'kept' if retained else 'returned (glibc defaults)'}, "
           f"{len(times[True])} steps per setting (median)")
     for setting, name in zip((True, False), names):
         print(f"  {name + ':':<22} {fps[setting]:6.2f} frames/s ({1000 * statistics.median(times[setting]):.0f} ms/step)")
