@@ -18,7 +18,7 @@ $(VENV)/.installed: pyproject.toml
 venv: $(VENV)/.installed
 
 # Simulate a small VoD-format dataset, train MVFAN on the CPU, evaluate it with the VoD protocol,
-# print the table and write figures and a report to runs/demo/ (about 7 minutes on 2 cores).
+# print the table and write figures and a report to runs/demo/ (about 6 minutes on 2 cores).
 demo: $(VENV)/.installed
 	$(VENV)/bin/mvfan demo --out runs/demo
 
