@@ -56,7 +56,7 @@ def config_name(input_name: str, model: str) -> str:
     return f"{'astyx' if input_name == 'astyx' else 'vod'}_{model}"
 
 
-def _split_names(text: str, allowed: Sequence[str], what: str) -> List[str]:
+def split_names(text: str, allowed: Sequence[str], what: str) -> List[str]:
     names = [t.strip() for t in text.split(",") if t.strip()]
     bad = [n for n in names if n not in allowed]
     if not names or bad:

@@ -46,7 +46,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import sys
 
-    from mvfan.bench import INPUTS, MODELS, PRECISIONS, BenchOptions, _split_names, format_results, run_bench
+    from mvfan.bench import INPUTS, MODELS, PRECISIONS, BenchOptions, split_names, format_results, run_bench
 
     try:
         points = [int(t) for t in args.points.split(",") if t.strip()]
@@ -57,8 +57,8 @@ def run(args: argparse.Namespace) -> int:
     if args.device.split(":")[0] not in ("cpu", "cuda"):
         raise MvfanError(f"--device: expected cpu or cuda[:N], got {args.device!r}")
     opts = BenchOptions(
-        inputs=_split_names(args.inputs, INPUTS, "inputs"), models=_split_names(args.models, MODELS, "models"),
-        precisions=_split_names(args.precisions, PRECISIONS, "precisions"), frames=args.frames, warmup=args.warmup,
+        inputs=split_names(args.inputs, INPUTS, "inputs"), models=split_names(args.models, MODELS, "models"),
+        precisions=split_names(args.precisions, PRECISIONS, "precisions"), frames=args.frames, warmup=args.warmup,
         astyx_root=args.astyx_root, astyx_split=args.astyx_split, reference=args.reference, threads=args.threads,
         retain_memory=not args.default_malloc,
         device=args.device, scaling=args.scaling, scaling_points=points, progress=not args.no_progress and not args.json,
