@@ -418,46 +418,6 @@ def _huge_int_path(value: Any, path: str) -> Optional[str]:
     return None
 
 
-def _read_config_yaml(path: Path) -> Dict[str, Any]:
-    """:func:`read_yaml`, with what an untrusted file can make the parser raise turned into ConfigErrors."""
-    try:
-        return read_yaml(path)
-    except UnicodeDecodeError as exc:
-        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start}); a config is a UTF-8 YAML file") from None
-    except RecursionError:
-        raise ConfigError(f"{path}: invalid YAML: lists or mappings nested too deeply") from None
-    except (ValueError, TypeError, KeyError, IndexError, AttributeError, OverflowError) as exc:
-        # PyYAML's safe constructors leak these for values they cannot build: an integer beyond
-        # Python's 4300-digit limit, `!!timestamp astyx`, `!!bool maybe`, `!!int ""`, ...
-        line = _unreadable_scalar_line(path)
-        where = f"{path}, line {line}" if line is not None else str(path)
-        raise ConfigError(f"{where}: invalid YAML: a value cannot be read ({type(exc).__name__}: {exc})"[:300]) from None
-
-
-def _unreadable_scalar_line(path: Path) -> Optional[int]:
-    """1-based line of the first scalar that PyYAML's safe constructors fail on (None if none is found)."""
-    try:
-        root = yaml.compose(path.read_text(encoding="utf-8"), Loader=yaml.SafeLoader)
-    except (OSError, ValueError, yaml.YAMLError, RecursionError):
-        return None
-    loader, stack, seen = yaml.SafeLoader(""), [root], set()
-    while stack:
-        node = stack.pop()
-        if node is None or id(node) in seen:
-            continue
-        seen.add(id(node))
-        if isinstance(node, yaml.ScalarNode):
-            try:
-                loader.construct_object(node)
-            except Exception:  # noqa: BLE001 - locating the failure that read_yaml already reported
-                return node.start_mark.line + 1
-        elif isinstance(node, yaml.MappingNode):
-            stack.extend(v for pair in reversed(node.value) for v in reversed(pair))
-        elif isinstance(node, yaml.SequenceNode):
-            stack.extend(reversed(node.value))
-    return None
-
-
 def load_config(path_or_name: PathLike, overrides: Sequence[str] = ()) -> Config:
     """Load a config file (or a built-in by name, e.g. ``"vod"``) and apply ``--set`` overrides.
 
@@ -467,7 +427,7 @@ def load_config(path_or_name: PathLike, overrides: Sequence[str] = ()) -> Config
         overrides: ``"a.b=value"`` strings, applied in order before the config is built.
     """
     path = _resolve(path_or_name)
-    raw = _read_config_yaml(path)
+    raw = read_yaml(path)
     for text in overrides:
         apply_override(Config, raw, text)
     source = str(path) + (" (with --set overrides)" if overrides else "")

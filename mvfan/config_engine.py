@@ -15,7 +15,7 @@ import math
 import os
 import re
 from pathlib import Path
-from typing import Any, Dict, List, Literal, Mapping, Sequence, Tuple, Type, TypeVar, Union
+from typing import Any, Dict, List, Literal, Mapping, Optional, Sequence, Tuple, Type, TypeVar, Union
 from typing import get_args, get_origin, get_type_hints
 
 import yaml
@@ -191,10 +191,7 @@ def _parse_override(text: str) -> Tuple[List[str], Any]:
     keys = key_path.strip().split(".")
     if not sep or not all(k.strip() for k in keys):
         raise ConfigError(f"--set {text!r}: expected KEY.PATH=VALUE, e.g. grid.bev_cell_m=[0.08,0.08,5]")
-    try:
-        value = yaml.safe_load(value_text)
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"--set {text!r}: the value is not valid YAML: {exc}") from None
+    value = safe_load_yaml(value_text, f"--set {text!r}", "the value is not valid YAML")
     return [k.strip() for k in keys], value
 
 
@@ -253,18 +250,67 @@ def _check_duplicate_keys(root: Any, source: str) -> None:
                 stack.append(value)
 
 
+# What PyYAML's safe constructors leak for values they cannot build: an integer beyond Python's
+# 4300-digit limit, `!!timestamp astyx`, `!!bool maybe`, `!!int ""`, ...
+_CONSTRUCTOR_ERRORS = (ValueError, TypeError, KeyError, IndexError, AttributeError, OverflowError)
+
+
+def safe_load_yaml(text: str, source: str, invalid: str = "invalid YAML", check_duplicates: bool = False) -> Any:
+    """``yaml.safe_load`` of untrusted text; every failure is a ConfigError "SOURCE[, line N]: INVALID: ...".
+
+    With ``check_duplicates`` equal keys in one mapping are refused too.
+    """
+    try:
+        if check_duplicates:
+            _check_duplicate_keys(yaml.compose(text, Loader=yaml.SafeLoader), source)
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{source}: {invalid}: {exc}") from None
+    except RecursionError:
+        raise ConfigError(f"{source}: {invalid}: lists or mappings nested too deeply") from None
+    except _CONSTRUCTOR_ERRORS as exc:
+        line = _unreadable_scalar_line(text)
+        where = f"{source}, line {line}" if line is not None else source
+        raise ConfigError(f"{where}: {invalid}: a value cannot be read ({type(exc).__name__}: {exc})"[:300]) from None
+
+
+def _unreadable_scalar_line(text: str) -> Optional[int]:
+    """1-based line of the first scalar that PyYAML's safe constructors fail on (None if none is found)."""
+    try:
+        root = yaml.compose(text, Loader=yaml.SafeLoader)
+    except (ValueError, yaml.YAMLError, RecursionError):
+        return None
+    loader, stack, seen = yaml.SafeLoader(""), [root], set()
+    while stack:
+        node = stack.pop()
+        if node is None or id(node) in seen:
+            continue
+        seen.add(id(node))
+        if isinstance(node, yaml.ScalarNode):
+            try:
+                loader.construct_object(node)
+            except Exception:  # noqa: BLE001 - locating the failure that safe_load_yaml already reported
+                return node.start_mark.line + 1
+        elif isinstance(node, yaml.MappingNode):
+            stack.extend(v for pair in reversed(node.value) for v in reversed(pair))
+        elif isinstance(node, yaml.SequenceNode):
+            stack.extend(reversed(node.value))
+    return None
+
+
 def read_yaml(path: PathLike) -> Dict[str, Any]:
-    """The raw mapping of a YAML file (``yaml.safe_load``; no python tags, no duplicate keys)."""
+    """The raw mapping of a YAML file (``yaml.safe_load``; no python tags, no duplicate keys).
+
+    Whatever an untrusted file holds, every failure is a ConfigError naming the file.
+    """
     source = os.fspath(path)
     try:
         text = Path(path).read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{source}: not UTF-8 text (byte {exc.start}); a config is a UTF-8 YAML file") from None
     except OSError as exc:
         raise ConfigError(f"{source}: cannot read config file: {exc.strerror or exc}") from None
-    try:
-        _check_duplicate_keys(yaml.compose(text, Loader=yaml.SafeLoader), source)
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{source}: invalid YAML: {exc}") from None
+    data = safe_load_yaml(text, source, check_duplicates=True)
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: expected a mapping of sections at the top level, got {describe(data)}")
     return data

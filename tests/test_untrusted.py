@@ -274,3 +274,10 @@ def test_nested_yaml_aliases_are_checked_in_linear_time(tmp_path):
     path.write_text("\n".join(lines + ["data:", "  classes: *a10"]) + "\n")
     with pytest.raises(ConfigError, match="laughs.yaml"):
         load_config(path)
+
+
+@pytest.mark.parametrize("value", ["!!int abc", "!!timestamp astyx", "!!bool maybe", "[" * 3000])
+def test_set_overrides_that_yaml_cannot_build_are_config_errors(value):
+    """`--set` values go through the same safe loader as files: no PyYAML exception escapes."""
+    with pytest.raises(ConfigError, match=r"--set .*not valid YAML"):
+        load_config("vod_mvfan", [f"train.lr={value}"])
