@@ -17,7 +17,12 @@ from mvfan.errors import DataFormatError, PathLike
 from mvfan.structures import BOX_FIELDS, Boxes3D, Frame
 
 Transform = Callable[[Frame, np.random.Generator], Frame]
-_FRAME_ID = re.compile(r"^[A-Za-z0-9_\-]+$")
+_FRAME_ID = re.compile(r"[A-Za-z0-9_\-]+")
+
+
+def is_frame_id(text: object) -> bool:
+    """Whether ``text`` is a frame id: letters, digits, '_' or '-' only, so always a plain file name."""
+    return isinstance(text, str) and _FRAME_ID.fullmatch(text) is not None
 
 
 @dataclass
@@ -70,7 +75,7 @@ def read_split_file(path: PathLike) -> List[str]:
         token = raw.strip()
         if not token:
             continue
-        if not _FRAME_ID.match(token):
+        if not is_frame_id(token):
             raise DataFormatError(path, f"expected one frame id (letters, digits, '_' or '-') a line, got {token[:40]!r}", line=number)
         if collecting is not None:
             collecting.listed += 1

@@ -24,13 +24,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import re
 from pathlib import Path
 from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence
 
 import numpy as np
 
 from mvfan.data.astyx import ASTYX_CLASSES, AstyxObject, json_number, parse_astyx_object, read_json
+from mvfan.data.dataset import is_frame_id
 from mvfan.data.kitti_format import KittiObject, VodCalibration, parse_label_line, radar_to_camera_boxes, read_text
 from mvfan.errors import DataFormatError, MvfanError, PathLike
 from mvfan.sim.files import write_atomic
@@ -42,8 +42,6 @@ __all__ = [
     "write_vod_detection_file", "write_vod_detections", "yaw_to_quaternion",
 ]
 
-# Frame ids become file names: the characters ImageSets lists allow (mvfan.data.dataset), nothing else.
-_FRAME_ID = re.compile(r"[A-Za-z0-9_\-]+")
 UNKNOWN = -1  # truncation / occlusion of a detection: KITTI and OpenPCDet result files write -1
 
 
@@ -53,7 +51,7 @@ def frame_file(out_dir: PathLike, frame_id: str, suffix: str, what: str = "detec
     Frame ids come from split lists and other files a user may not have written: ``../x``, an
     absolute path, a separator or a newline must never let a writer leave ``out_dir``.
     """
-    if not isinstance(frame_id, str) or not _FRAME_ID.fullmatch(frame_id):
+    if not is_frame_id(frame_id):
         raise MvfanError(f"{what}: frame id {frame_id!r:.80} cannot be a file name (letters, digits, '_' or '-' only)")
     return Path(out_dir) / f"{frame_id}{suffix}"
 
@@ -274,7 +272,7 @@ def _frame_paths(directory: PathLike, frame_ids: Optional[Sequence[str]], suffix
             raise DataFormatError(folder, f"no {what} files (*{suffix}) in this folder; expected one <frame_id>{suffix} a frame")
         return {p.name[: -len(suffix)]: p for p in found}
     ids = [str(i) for i in frame_ids]
-    unsafe = [i for i in ids if not _FRAME_ID.fullmatch(i)]
+    unsafe = [i for i in ids if not is_frame_id(i)]
     if unsafe:
         raise DataFormatError(folder, f"listed frame id {unsafe[0][:60]!r} cannot be a file name in this folder "
                               "(letters, digits, '_' or '-' only)")
