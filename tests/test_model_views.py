@@ -6,6 +6,7 @@ import math
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 from mvfan.model.multiview import MultiScaleResNet, ViewEncoder, ViewFeatures
 from mvfan.model.pfn import PillarFeatureNet, cylinder_coords, decorate_bev, decorate_cylinder, decorated_channels
@@ -214,6 +215,33 @@ def _dense_reference(query, key, value, offsets):
     batch = torch.repeat_interleave(torch.arange(offsets.numel() - 1), offsets[1:] - offsets[:-1])
     w = torch.sigmoid(query @ key.T / math.sqrt(query.shape[1])) * (batch[:, None] == batch[None, :])
     return (w / w.sum(dim=1, keepdim=True)) @ value
+
+
+def test_frame_attention_is_finite_where_every_sigmoid_underflows():
+    """Rows whose logits all lie below about -104 made sigmoid / sum 0 / 0 (NaN) and killed training
+    steps on real Astyx frames. The normalised weights are a softmax of logsigmoid: well defined there
+    (about softmax(x) for x << 0), finite in backward, and equal to the literal formula elsewhere."""
+    g = torch.Generator().manual_seed(5)
+    offsets = torch.tensor([0, 6, 10])
+    q = torch.rand(10, 4, generator=g) + 0.1  # positive rows
+    k = torch.randn(10, 4, generator=g)
+    v = torch.randn(10, 3, generator=g)
+    for shift in (300.0, 1e4):
+        kk = k - shift  # every logit of every row far below zero
+        leaves = [t.clone().requires_grad_(True) for t in (q, kk, v)]
+        out = frame_sigmoid_attention(*leaves, offsets)
+        assert bool(torch.isfinite(out).all())
+        out.sum().backward()
+        assert all(bool(torch.isfinite(t.grad).all()) for t in leaves)
+        logits = (q @ kk.T) / 2.0
+        assert float(logits.max()) < -104
+        assert bool(torch.isnan(_dense_reference(q, kk, v, offsets)).all())  # the literal formula: 0 / 0
+        for lo, hi in ((0, 6), (6, 10)):  # the limit: softmax of the logits within the frame
+            expected = torch.softmax(F.logsigmoid(logits[lo:hi, lo:hi]), dim=1) @ v[lo:hi]
+            torch.testing.assert_close(out[lo:hi].detach(), expected, atol=1e-5, rtol=1e-5)
+    # The literal formula, where it is finite, agrees to rounding.
+    torch.testing.assert_close(frame_sigmoid_attention(q * 3, k * 3, v, offsets), _dense_reference(q * 3, k * 3, v, offsets),
+                               atol=1e-6, rtol=0)
 
 
 def test_frame_attention_blocked_equals_unblocked():

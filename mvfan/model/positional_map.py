@@ -17,6 +17,7 @@ import math
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
@@ -47,10 +48,17 @@ def local_geometry(xyz: Tensor, offsets: Tensor, k: int) -> Tensor:
 
 
 def _attention_rows(query: Tensor, key: Tensor, value: Tensor, scale: float) -> Tensor:
-    """(r, d) query rows against one frame's (n, d) keys and (n, C) values -> (r, C)."""
-    w = torch.sigmoid((query @ key.transpose(0, 1)) * scale)  # (r, n)
+    """(r, d) query rows against one frame's (n, d) keys and (n, C) values -> (r, C).
+
+    ``sigmoid(x_j) / sum_k sigmoid(x_k)`` is computed as ``exp(s_j - m) / sum_k exp(s_k - m)`` with
+    ``s = logsigmoid(x)`` and ``m`` the row maximum of ``s``: the same weights, but the divisor is at
+    least 1. Taken literally, a row whose logits are all below about -104 gives 0 / 0 (NaN), and
+    rows near that give infinite gradients; trained models on real Astyx frames reach such rows.
+    """
+    s = F.logsigmoid((query @ key.transpose(0, 1)) * scale)  # (r, n), <= 0
+    w = torch.exp(s - s.amax(dim=1, keepdim=True).detach())  # (r, n) in (0, 1], 1 at each row's maximum
     acc = torch.promote_types(w.dtype, torch.float32)
-    row_sum = w.sum(dim=1, keepdim=True, dtype=acc)  # (r, 1), > 0
+    row_sum = w.sum(dim=1, keepdim=True, dtype=acc)  # (r, 1), >= 1
     # Dividing after the product equals dividing w first, with r x C instead of r x n divisions.
     out = (w @ value).to(acc) / row_sum  # (r, C)
     return out.to(torch.promote_types(w.dtype, value.dtype))
