@@ -32,6 +32,15 @@ def test_model_configs_share_their_dataset_section(name):
     assert "model:" in dump_config(load_config(name))
 
 
+@pytest.mark.parametrize("variant", ["pointpillars", "pp_mv", "pp_fa", "mvfan"])
+def test_astyx_has_the_table_2_variants_and_the_two_main_ablations(variant):
+    """benchmarks/astyx.py trains these four on real Astyx data (docs/results.md)."""
+    astyx, vod = load_config(f"astyx_{variant}").model, load_config(f"vod_{variant}").model
+    assert (astyx.multi_view, astyx.positional_map, astyx.radar_assisted) == ABLATIONS[variant]
+    same = lambda m: {k: v for k, v in config_to_dict(m).items() if k not in ("anchor_sizes_m", "anchor_z_m", "matched_iou", "unmatched_iou")}  # noqa: E731
+    assert same(astyx) == same(vod)  # the architecture is the VoD one; only the class-specific fields differ
+
+
 def test_paper_anchor_sizes_and_thresholds():
     vod = load_config("vod_mvfan").model
     assert vod.anchor_sizes_m == ((3.9, 1.6, 1.56), (0.8, 0.6, 1.73), (1.76, 0.6, 1.73))

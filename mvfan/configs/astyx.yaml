@@ -1,4 +1,4 @@
-# Astyx HiRes2019, radar only: data and grids (the paper's Table 1) for simulate / inspect; the models are astyx_mvfan, astyx_pointpillars.
+# Astyx HiRes2019, radar only: data and grids (the paper's Table 1) for simulate / inspect; the models are astyx_mvfan, astyx_pointpillars, astyx_pp_mv, astyx_pp_fa.
 # Every field is written out; `mvfan` refuses unknown keys. See docs/config.md.
 
 data:
