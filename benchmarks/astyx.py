@@ -1,0 +1,342 @@
+"""Astyx real-data benchmark: train a config on one split, score it on another with the Astyx protocol.
+
+Two subcommands:
+
+``train`` trains ``--config`` once per seed with `mvfan train` (one run folder per seed, resumable:
+running the same command again continues an interrupted run and skips a finished one), then runs
+the final checkpoint over ``--eval-split`` with `mvfan predict` and scores the detection files with
+`mvfan evaluate` twice: the official Astyx protocol and ``--openpcdet-compat`` (the RPFA-Net
+pipeline's 2D height filter, docs/evaluation.md). It writes, under ``--out``:
+
+* ``seed_S/``: the `mvfan train` run (config.yaml, checkpoints/, metrics.jsonl, eval/, tensorboard/),
+  ``predictions/``, ``final_eval.json`` / ``final_eval_compat.json`` and ``result.json`` (the
+  schedule, the final figures, the learning curve and the wall time);
+* ``summary.md``: the table per seed with mean and spread; ``curve.png``: the learning curves.
+
+``report`` combines several ``--out`` folders (one per variant) into one markdown table beside the
+paper's Table 2, with mean and min-max over seeds, and one figure of all learning curves.
+
+The data root and split names are arguments, so the same commands run the standard split of the
+full release (``--train-split train --eval-split val``). Examples (docs/results.md has the runs)::
+
+    python benchmarks/astyx.py train --config astyx_mvfan --data-root ../shared/datasets/astyx_hires2019 \\
+        --train-split dev_train --eval-split dev_val --seeds 0,1 --out runs/astyx/mvfan
+    python benchmarks/astyx.py train --config astyx_pointpillars ... --epochs 2 \\
+        --set train.precision=bf16 --set train.batch_size=4 --threads 1 --out runs/astyx/pointpillars
+    python benchmarks/astyx.py report runs/astyx/pointpillars runs/astyx/pp_mv runs/astyx/pp_fa runs/astyx/mvfan \\
+        --markdown runs/astyx/table.md --plot runs/astyx/curves.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence
+
+LEVELS = ("easy", "moderate", "hard")
+KINDS = ("3d", "bev")
+# The paper's Table 2 (Car AP at IoU 0.5, Astyx, its 75 / 25 split; AP|R11 by the RPFA-Net pipeline).
+PAPER = {
+    "PointPillars": {"3d": (30.14, 24.06, 21.91), "bev": (45.66, 36.71, 35.30)},
+    "MVFAN": {"3d": (45.60, 39.52, 38.53), "bev": (58.68, 50.24, 46.56)},
+}
+VARIANT_NAMES = {(False, False, False): "PointPillars", (True, True, False): "PP + MV", (True, False, False): "PP + MV w/o PM",
+                 (False, False, True): "PP + FA", (True, False, True): "MVFAN w/o PM", (True, True, True): "MVFAN"}
+
+
+class BenchError(RuntimeError):
+    """A failed step, with what to do about it."""
+
+
+# ---------------------------------------------------------------------------------------- train
+
+
+def _mvfan(args: Sequence[str], env: Dict[str, str], log: Path) -> float:
+    """Run ``python -m mvfan ARGS``, its output both on the terminal and appended to ``log``; the wall seconds."""
+    cmd = [sys.executable, "-m", "mvfan", *args]
+    # PYTHONSAFEPATH (3.11+): the working directory is not put on sys.path, so a run folder named
+    # `mvfan/` beside the command cannot shadow the package.
+    env = {**env, "PYTHONSAFEPATH": "1", "PYTHONUNBUFFERED": "1"}
+    start = time.perf_counter()
+    with open(log, "a", encoding="utf-8") as fh:
+        fh.write(f"$ {' '.join(cmd)}\n")
+        fh.flush()
+        proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            sys.stdout.write(line)
+            sys.stdout.flush()
+            fh.write(line)
+            fh.flush()
+        code = proc.wait()
+    if code != 0:
+        raise BenchError(f"`{' '.join(cmd)}` exited with status {code}; its output is in {log}")
+    return time.perf_counter() - start
+
+
+def _read_jsonl(path: Path) -> List[dict]:
+    records = []
+    if path.is_file():
+        for line in path.read_text(encoding="utf-8").splitlines():
+            try:
+                records.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue  # a line cut by a kill
+    return records
+
+
+def _figures(metrics: dict) -> Dict[str, Dict[str, Dict[str, float]]]:
+    """``{kind: {level: {r11, r40}}}`` of an Astyx evaluation JSON."""
+    try:
+        return {k: {lv: {r: float(metrics[lv]["Car"][k][r]) for r in ("r11", "r40")} for lv in LEVELS} for k in KINDS}
+    except (KeyError, TypeError) as err:
+        raise BenchError(f"not an Astyx evaluation result (missing {err}); is the config an Astyx one?") from None
+
+
+def train_seed(args: argparse.Namespace, seed: int, env: Dict[str, str]) -> dict:
+    run = Path(args.out) / f"seed_{seed}"
+    result_path = run / "result.json"
+    if result_path.is_file():
+        print(f"astyx: {run} is finished ({result_path}); skipped")
+        return json.loads(result_path.read_text(encoding="utf-8"))
+    log = Path(args.out) / f"seed_{seed}.log"
+    if (run / "checkpoints" / "last.pt").is_file():
+        cmd = ["train", "--resume", str(run)]
+        print(f"astyx: continuing {run}")
+    else:
+        cmd = ["train", "--config", args.config, "--data-root", args.data_root, "--out", str(run), "--overwrite",
+               "--set", f"data.train_split={args.train_split}", "--set", f"data.val_split={args.eval_split}",
+               "--set", f"train.seed={seed}"]
+        if args.epochs is not None:
+            cmd += ["--epochs", str(args.epochs)]
+        if args.max_steps is not None:
+            cmd += ["--max-steps", str(args.max_steps)]
+        for item in args.set:
+            cmd += ["--set", item]
+    if args.num_workers is not None:
+        cmd += ["--num-workers", str(args.num_workers)]
+    if args.no_progress:
+        cmd.append("--no-progress")
+    wall_train = _mvfan(cmd, env, log)
+
+    # The final checkpoint (not best.pt: picking by the evaluation split would flatter the figures).
+    pred = run / "predictions"
+    ckpt = run / "checkpoints" / "last.pt"
+    wall_eval = _mvfan(["predict", "--checkpoint", str(ckpt), "--data-root", args.data_root, "--split", args.eval_split,
+                        "--out", str(pred), "--overwrite", "--no-progress"], env, log)
+    scores = {}
+    for name, extra in (("official", []), ("openpcdet_compat", ["--openpcdet-compat"])):
+        path = run / ("final_eval.json" if name == "official" else "final_eval_compat.json")
+        wall_eval += _mvfan(["evaluate", "--dataset", "astyx", "--data-root", args.data_root, "--split", args.eval_split,
+                             "--pred-dir", str(pred), "--json", str(path), *extra], env, log)
+        scores[name] = _figures(json.loads(path.read_text(encoding="utf-8")))
+
+    records = _read_jsonl(run / "metrics.jsonl")
+    cfg_text = (run / "config.yaml").read_text(encoding="utf-8")
+    import yaml  # PyYAML is a dependency of mvfan
+
+    cfg = yaml.safe_load(cfg_text)
+    train_rec = [r for r in records if r.get("kind") == "train"]
+    val_rec = [r for r in records if r.get("kind") == "val"]
+    if not val_rec:
+        raise BenchError(f"{run / 'metrics.jsonl'} holds no validation record; did the run finish?")
+    result = {
+        "config": args.config, "seed": seed, "data_root": str(args.data_root),
+        "train_split": cfg["data"]["train_split"], "eval_split": cfg["data"]["val_split"],
+        "switches": [cfg["model"]["multi_view"], cfg["model"]["positional_map"], cfg["model"]["radar_assisted"]],
+        "schedule": {k: cfg["train"][k] for k in ("epochs", "max_steps", "batch_size", "micro_batch_size", "lr", "precision")},
+        "steps": int(val_rec[-1]["step"]),
+        "train_time_s": float(val_rec[-1]["time_s"]),  # training + in-run validations, over resumes
+        "wall_s_this_call": round(wall_train + wall_eval, 1),
+        "threads": env.get("OMP_NUM_THREADS", "default"),
+        "final": scores["official"],
+        "final_openpcdet_compat": scores["openpcdet_compat"],
+        # The in-run validation of the last step equals `final` (same weights, same protocol): a check.
+        "final_in_run_moderate_3d_r11": float(val_rec[-1]["value"]),
+        "curve": [{"step": r["step"], "epoch": r["epoch"], "time_s": r["time_s"],
+                   **{f"{lv}_{k}_r11": float(r["metrics"][lv]["Car"][k]["r11"]) for lv in LEVELS for k in KINDS}}
+                  for r in val_rec],
+        "loss": [{"step": r["step"], "total": (r.get("loss") or {}).get("total"),
+                  **{f"loss_{k}": v for k, v in (r.get("loss") or {}).items() if k != "total"}} for r in train_rec],
+    }
+    tmp = result_path.with_name(result_path.name + ".tmp")
+    tmp.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+    os.replace(tmp, result_path)
+    return result
+
+
+def cmd_train(args: argparse.Namespace) -> None:
+    root = Path(args.data_root)
+    if not (root / "radar_6455").is_dir():
+        raise BenchError(f"--data-root {root}: no radar_6455/ folder; expected the Astyx release folder (dataset_astyx_hires2019)")
+    try:
+        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    except ValueError:
+        raise BenchError(f"--seeds {args.seeds!r}: expected comma-separated integers, e.g. 0,1") from None
+    if not seeds:
+        raise BenchError("--seeds: give at least one seed")
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ)
+    if args.threads:
+        env.update(OMP_NUM_THREADS=str(args.threads), MKL_NUM_THREADS=str(args.threads))
+    results = [train_seed(args, s, env) for s in seeds]
+    write_report([args.out], Path(args.out) / "summary.md", Path(args.out) / "curve.png", per_seed=True)
+    print((Path(args.out) / "summary.md").read_text(encoding="utf-8"))
+    del results
+
+
+# ---------------------------------------------------------------------------------------- report
+
+
+def load_results(out: str) -> List[dict]:
+    results = [json.loads(p.read_text(encoding="utf-8")) for p in sorted(Path(out).glob("seed_*/result.json"))]
+    if not results:
+        raise BenchError(f"{out}: no seed_*/result.json; run `astyx.py train --out {out}` first")
+    return results
+
+
+def variant_name(result: dict) -> str:
+    return VARIANT_NAMES.get(tuple(result["switches"]), result["config"])
+
+
+def _mean_spread(values: List[float]) -> str:
+    mean = statistics.fmean(values)
+    if len(values) == 1:
+        return f"{mean:.2f}"
+    return f"{mean:.2f} ({min(values):.2f}-{max(values):.2f})"
+
+
+def _row(name: str, results: List[dict], key: str, metric: str) -> str:
+    cells = [_mean_spread([r[key][k][lv][metric] for r in results]) for k in KINDS for lv in LEVELS]
+    hours = statistics.fmean(r["train_time_s"] for r in results) / 3600
+    seeds = ",".join(str(r["seed"]) for r in results)
+    return f"| {name} | {seeds} | " + " | ".join(cells) + f" | {hours:.2f} |"
+
+
+def verdict(baseline: List[dict], model: List[dict], key: str = "final") -> str:
+    """Whether ``model`` beats ``baseline`` on moderate 3D AP|R11 beyond the seed spread: its worst
+    seed above the baseline's best (the two ranges do not overlap)."""
+    a = [r[key]["3d"]["moderate"]["r11"] for r in baseline]
+    b = [r[key]["3d"]["moderate"]["r11"] for r in model]
+    gap = statistics.fmean(b) - statistics.fmean(a)
+    names = f"{variant_name(model[0])} vs {variant_name(baseline[0])}"
+    if min(b) > max(a):
+        return (f"{variant_name(model[0])} beats {variant_name(baseline[0])} on moderate 3D AP|R11 beyond the seed spread: "
+                f"+{gap:.2f} (worst seed {min(b):.2f} > best seed {max(a):.2f})")
+    return (f"not beyond the seed spread ({names}): mean difference {gap:+.2f}; ranges "
+            f"{min(b):.2f}-{max(b):.2f} and {min(a):.2f}-{max(a):.2f} overlap or are reversed")
+
+
+def write_report(outs: Sequence[str], markdown: Optional[Path], plot: Optional[Path], *, per_seed: bool = False) -> str:
+    groups = [load_results(o) for o in outs]
+    head = ("| variant | seeds | 3D easy | 3D moderate | 3D hard | BEV easy | BEV moderate | BEV hard | train h / seed |\n"
+            "|---|---|---|---|---|---|---|---|---|")
+    lines = []
+    first = groups[0][0]
+    lines.append(f"Astyx Car AP (%), IoU 0.5, trained on `{first['train_split']}`, scored on `{first['eval_split']}`; "
+                 "mean over seeds (min-max in brackets); the final checkpoint of each run.\n")
+    for key, metric, title in (("final", "r11", "AP|R11, official protocol"), ("final", "r40", "AP|R40, official protocol"),
+                               ("final_openpcdet_compat", "r11", "AP|R11 with --openpcdet-compat (the paper's pipeline)")):
+        lines += [f"**{title}**\n", head]
+        for group in groups:
+            lines.append(_row(variant_name(group[0]), group, key, metric))
+            if per_seed and len(group) > 1:
+                lines += [_row(f"{variant_name(r)}, seed {r['seed']}", [r], key, metric) for r in group]
+        if metric == "r11":
+            for name, paper in PAPER.items():
+                cells = [f"{v:.2f}" for k in KINDS for v in paper[k]]
+                lines.append(f"| {name} (paper, Table 2) | | " + " | ".join(cells) + " | |")
+        lines.append("")
+    lines.append("Schedules:\n")
+    for group in groups:
+        s = group[0]["schedule"]
+        lines.append(f"* {variant_name(group[0])} (`{group[0]['config']}`): {s['epochs']} epochs"
+                     + (f", capped at {s['max_steps']} steps" if s["max_steps"] else "")
+                     + f" ({group[0]['steps']} steps), batch {s['batch_size']}"
+                     + (f" in micro-batches of {s['micro_batch_size']}" if s["micro_batch_size"] else "")
+                     + f", peak lr {s['lr']}, {s['precision']}, {group[0]['threads']} thread(s) per run")
+    by_name = {variant_name(g[0]): g for g in groups}
+    if "PointPillars" in by_name and "MVFAN" in by_name:
+        lines += ["", "Verdict: " + verdict(by_name["PointPillars"], by_name["MVFAN"])]
+    text = "\n".join(lines) + "\n"
+    if markdown is not None:
+        markdown.write_text(text, encoding="utf-8")
+    if plot is not None:
+        plot_curves(groups, plot)
+    return text
+
+
+def plot_curves(groups: List[List[dict]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_ap, ax_loss) = plt.subplots(1, 2, figsize=(11, 4))
+    for gi, group in enumerate(groups):
+        color = f"C{gi}"
+        for si, r in enumerate(group):
+            label = f"{variant_name(r)} s{r['seed']}"
+            style = "-" if si == 0 else "--"
+            ax_ap.plot([c["epoch"] for c in r["curve"]], [c["moderate_3d_r11"] for c in r["curve"]], style, marker="o",
+                       color=color, label=label)
+            steps = [x["step"] for x in r["loss"] if x["total"] is not None]
+            losses = [x["total"] for x in r["loss"] if x["total"] is not None]
+            ax_loss.plot(steps, losses, style, color=color, label=label)
+    ax_ap.set(xlabel="epoch", ylabel="moderate 3D AP|R11 (%)", title="validation")
+    ax_loss.set(xlabel="optimizer step", ylabel="total loss", title="training", yscale="log")
+    ax_ap.grid(alpha=0.3)
+    ax_loss.grid(alpha=0.3)
+    ax_loss.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def cmd_report(args: argparse.Namespace) -> None:
+    text = write_report(args.outs, Path(args.markdown) if args.markdown else None, Path(args.plot) if args.plot else None,
+                        per_seed=args.per_seed)
+    print(text)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    t = sub.add_parser("train", help="train a config per seed and score the final checkpoint on the evaluation split")
+    t.add_argument("--config", required=True, help="built-in config name (astyx_mvfan, astyx_pointpillars, astyx_pp_mv, astyx_pp_fa) or YAML file")
+    t.add_argument("--data-root", required=True, help="the Astyx release folder (dataset_astyx_hires2019)")
+    t.add_argument("--train-split", default="train", help="split trained on (default train; dev_train inside train)")
+    t.add_argument("--eval-split", default="val", help="split scored, also the in-run validation split (default val; dev_val)")
+    t.add_argument("--seeds", default="0", help="comma-separated seeds, one run each (default 0)")
+    t.add_argument("--epochs", type=int, default=None, help="default: the config's train.epochs (the paper's 80)")
+    t.add_argument("--max-steps", type=int, default=None, help="cap the schedule at N optimizer steps")
+    t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override for mvfan train (repeatable)")
+    t.add_argument("--threads", type=int, default=0, help="OMP/MKL threads per run (default: torch's choice)")
+    t.add_argument("--num-workers", type=int, default=None, help="DataLoader workers (default: the config's)")
+    t.add_argument("--no-progress", action="store_true", help="no progress bar in mvfan train")
+    t.add_argument("--out", required=True, help="folder of this variant's runs (seed_S/ each)")
+    t.set_defaults(func=cmd_train)
+    r = sub.add_parser("report", help="one table (and figure) of several variants' folders, beside the paper's Table 2")
+    r.add_argument("outs", nargs="+", help="--out folders of `astyx.py train`")
+    r.add_argument("--markdown", default=None, help="also write the table to this file")
+    r.add_argument("--plot", default=None, help="write the learning curves to this PNG")
+    r.add_argument("--per-seed", action="store_true", help="one row per seed as well")
+    r.set_defaults(func=cmd_report)
+    args = parser.parse_args(argv)
+    try:
+        args.func(args)
+    except BenchError as err:
+        print(f"astyx: error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
