@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import statistics
 import subprocess
@@ -77,7 +76,8 @@ def _mvfan(args: Sequence[str], env: Dict[str, str], log: Path) -> float:
             fh.flush()
         code = proc.wait()
     if code != 0:
-        raise BenchError(f"`{' '.join(cmd)}` exited with status {code}; its output is in {log}")
+        how = f"was killed by signal {-code}" + (" (SIGKILL: out of memory?)" if code == -9 else "") if code < 0 else f"exited with status {code}"
+        raise BenchError(f"`{' '.join(cmd)}` {how}; its output is in {log}. The same command again resumes the run from its last checkpoint")
     return time.perf_counter() - start
 
 
@@ -186,10 +186,9 @@ def cmd_train(args: argparse.Namespace) -> None:
     env = dict(os.environ)
     if args.threads:
         env.update(OMP_NUM_THREADS=str(args.threads), MKL_NUM_THREADS=str(args.threads))
-    results = [train_seed(args, s, env) for s in seeds]
-    write_report([args.out], Path(args.out) / "summary.md", Path(args.out) / "curve.png", per_seed=True)
-    print((Path(args.out) / "summary.md").read_text(encoding="utf-8"))
-    del results
+    for seed in seeds:
+        train_seed(args, seed, env)
+    print(write_report([args.out], Path(args.out) / "summary.md", Path(args.out) / "curve.png", per_seed=True))
 
 
 # ---------------------------------------------------------------------------------------- report
@@ -261,7 +260,7 @@ def write_report(outs: Sequence[str], markdown: Optional[Path], plot: Optional[P
                      + (f", capped at {s['max_steps']} steps" if s["max_steps"] else "")
                      + f" ({group[0]['steps']} steps), batch {s['batch_size']}"
                      + (f" in micro-batches of {s['micro_batch_size']}" if s["micro_batch_size"] else "")
-                     + f", peak lr {s['lr']}, {s['precision']}, {group[0]['threads']} thread(s) per run")
+                     + f", peak lr {s['lr']}, {s['precision']}, {' / '.join(sorted({str(r['threads']) for r in group}))} thread(s) per run")
     by_name = {variant_name(g[0]): g for g in groups}
     if "PointPillars" in by_name and "MVFAN" in by_name:
         lines += ["", "Verdict: " + verdict(by_name["PointPillars"], by_name["MVFAN"])]

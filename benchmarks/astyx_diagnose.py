@@ -8,7 +8,8 @@ Runs the checkpoint (the optimised inference path, in its training precision) ov
   mask: mean A on foreground / background points, recall and precision at A >= 0.5, ROC AUC;
 * **detections**: detections per frame, and the share of ground-truth objects that some detection
   (score above the model's threshold) overlaps at BEV IoU >= 0.5 and at 3D IoU >= 0.5;
-* **radar features at test time**: the headline AP, then again with each radar feature replaced by
+* **radar features at test time**: the headline AP (and, for Astyx, moderate 3D R40 and BEV R11 /
+  R40), then again with each radar feature replaced by
   its split mean (the information removed, the scale kept): how much the trained model uses it.
 
     python benchmarks/astyx_diagnose.py --checkpoint runs/astyx/mvfan/seed_0/checkpoints/last.pt \\
@@ -142,12 +143,16 @@ def diagnose(checkpoint: str, data_root: Optional[str], split: str, batch_size: 
                             "gt_objects": rec["gt"],
                             "gt_found_bev_0.5": rec["bev"] / rec["gt"] if rec["gt"] else None,
                             "gt_found_3d_0.5": rec["3d"] / rec["gt"] if rec["gt"] else None}
-    scores = {"as_is": metric_at(evaluate_detections(ds, base["detections"]).metrics, headline)}
+    # The headline and its neighbours: AP|R11 at low AP is dominated by the top few detections, so R40 and BEV too.
+    figures = [headline] + [headline.replace(".3d.r11", tail) for tail in (".3d.r40", ".bev.r11", ".bev.r40")
+                            if headline.endswith(".3d.r11")]
+    pick = lambda dets: {f: round(metric_at(evaluate_detections(ds, dets).metrics, f), 4) for f in figures}  # noqa: E731
+    scores = {"as_is": pick(base["detections"])}
     for name in cfg.data.radar_features:
         mean = float(feats[:, names.index(name)].mean()) if len(feats) else 0.0
         dets = run_pass(net, ds, precision, dev, batch_size, column=name, value=mean)["detections"]
-        scores[f"{name}_replaced_by_mean"] = metric_at(evaluate_detections(ds, dets).metrics, headline)
-    report["test_time_feature_removal"] = {"metric": headline, **scores}
+        scores[f"{name}_replaced_by_mean"] = pick(dets)
+    report["test_time_feature_removal"] = scores
     return report
 
 

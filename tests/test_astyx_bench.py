@@ -136,7 +136,9 @@ def test_diagnose_reports_the_positional_map_recall_and_feature_use(tmp_path):
     assert report["frames"] > 0 and 0 < report["points"]["foreground_share"] < 1
     assert set(report["points"]["features"]) == {"v_r", "mag"}
     assert 0 <= report["positional_map"]["roc_auc"] <= 1
-    assert set(report["test_time_feature_removal"]) == {"metric", "as_is", "v_r_replaced_by_mean", "mag_replaced_by_mean"}
+    removal = report["test_time_feature_removal"]
+    assert set(removal) == {"as_is", "v_r_replaced_by_mean", "mag_replaced_by_mean"}
+    assert set(removal["as_is"]) == {"moderate.Car.3d.r11", "moderate.Car.3d.r40", "moderate.Car.bev.r11", "moderate.Car.bev.r40"}
     bad = subprocess.run([sys.executable, str(PROJECT / "benchmarks" / "astyx_diagnose.py"), "--checkpoint", str(tmp_path / "none.pt")],
                          cwd=tmp_path, capture_output=True, text=True)
     assert bad.returncode == 2 and "none.pt" in bad.stderr
@@ -155,3 +157,14 @@ def test_roc_auc_counts_pairs_with_ties_as_half():
     brute = ((pos[:, None] > neg[None, :]).sum() + 0.5 * (pos[:, None] == neg[None, :]).sum()) / (len(pos) * len(neg))
     assert diag.roc_auc(scores, positive) == pytest.approx(brute, abs=1e-12)
     assert np.isnan(diag.roc_auc(scores, np.zeros(200, bool)))
+
+
+@pytest.mark.parametrize("variant", ["pointpillars", "pp_mv", "pp_fa", "mvfan"])
+def test_the_committed_trained_configs_are_the_builtin_ones_with_the_documented_schedule(variant):
+    """benchmarks/astyx_configs/ holds what docs/results.md says was trained."""
+    from mvfan.config import load_config
+
+    schedule = ["data.train_split=dev_train", "data.val_split=dev_val", "train.epochs=2", "train.batch_size=4",
+                "train.precision=bf16", "train.eval_every_epochs=1", "train.precise_bn_batches=4"]
+    path = PROJECT / "benchmarks" / "astyx_configs" / f"astyx_{variant}_2ep.yaml"
+    assert load_config(str(path)) == load_config(f"astyx_{variant}", schedule)
