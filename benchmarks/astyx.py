@@ -39,6 +39,11 @@ import time
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
+from mvfan.config import load_config
+from mvfan.engine.logging import read_metrics
+from mvfan.errors import MvfanError
+from mvfan.eval.protocol import metric_at
+
 LEVELS = ("easy", "moderate", "hard")
 KINDS = ("3d", "bev")
 # The paper's Table 2 (Car AP at IoU 0.5, Astyx, its 75 / 25 split; AP|R11 by the RPFA-Net pipeline).
@@ -81,23 +86,12 @@ def _mvfan(args: Sequence[str], env: Dict[str, str], log: Path) -> float:
     return time.perf_counter() - start
 
 
-def _read_jsonl(path: Path) -> List[dict]:
-    records = []
-    if path.is_file():
-        for line in path.read_text(encoding="utf-8").splitlines():
-            try:
-                records.append(json.loads(line))
-            except json.JSONDecodeError:
-                continue  # a line cut by a kill
-    return records
-
-
-def _figures(metrics: dict) -> Dict[str, Dict[str, Dict[str, float]]]:
+def _figures(metrics: dict, recalls: Sequence[str] = ("r11", "r40")) -> Dict[str, Dict[str, Dict[str, float]]]:
     """``{kind: {level: {r11, r40}}}`` of an Astyx evaluation JSON."""
     try:
-        return {k: {lv: {r: float(metrics[lv]["Car"][k][r]) for r in ("r11", "r40")} for lv in LEVELS} for k in KINDS}
-    except (KeyError, TypeError) as err:
-        raise BenchError(f"not an Astyx evaluation result (missing {err}); is the config an Astyx one?") from None
+        return {k: {lv: {r: metric_at(metrics, f"{lv}.Car.{k}.{r}") for r in recalls} for lv in LEVELS} for k in KINDS}
+    except MvfanError as err:
+        raise BenchError(f"not an Astyx evaluation result ({err}); is the config an Astyx one?") from None
 
 
 def train_seed(args: argparse.Namespace, seed: int, env: Dict[str, str]) -> dict:
@@ -138,20 +132,17 @@ def train_seed(args: argparse.Namespace, seed: int, env: Dict[str, str]) -> dict
                              "--pred-dir", str(pred), "--json", str(path), *extra], env, log)
         scores[name] = _figures(json.loads(path.read_text(encoding="utf-8")))
 
-    records = _read_jsonl(run / "metrics.jsonl")
-    cfg_text = (run / "config.yaml").read_text(encoding="utf-8")
-    import yaml  # PyYAML is a dependency of mvfan
-
-    cfg = yaml.safe_load(cfg_text)
+    records = read_metrics(run / "metrics.jsonl")
+    cfg = load_config(str(run / "config.yaml"))
     train_rec = [r for r in records if r.get("kind") == "train"]
     val_rec = [r for r in records if r.get("kind") == "val"]
     if not val_rec:
         raise BenchError(f"{run / 'metrics.jsonl'} holds no validation record; did the run finish?")
     result = {
         "config": args.config, "seed": seed, "data_root": str(args.data_root),
-        "train_split": cfg["data"]["train_split"], "eval_split": cfg["data"]["val_split"],
-        "switches": [cfg["model"]["multi_view"], cfg["model"]["positional_map"], cfg["model"]["radar_assisted"]],
-        "schedule": {k: cfg["train"][k] for k in ("epochs", "max_steps", "batch_size", "micro_batch_size", "lr", "precision")},
+        "train_split": cfg.data.train_split, "eval_split": cfg.data.val_split,
+        "switches": [cfg.model.multi_view, cfg.model.positional_map, cfg.model.radar_assisted],
+        "schedule": {k: getattr(cfg.train, k) for k in ("epochs", "max_steps", "batch_size", "micro_batch_size", "lr", "precision")},
         "steps": int(val_rec[-1]["step"]),
         "train_time_s": float(val_rec[-1]["time_s"]),  # training + in-run validations, over resumes
         "wall_s_this_call": round(wall_train + wall_eval, 1),
@@ -161,7 +152,7 @@ def train_seed(args: argparse.Namespace, seed: int, env: Dict[str, str]) -> dict
         # The in-run validation of the last step equals `final` (same weights, same protocol): a check.
         "final_in_run_moderate_3d_r11": float(val_rec[-1]["value"]),
         "curve": [{"step": r["step"], "epoch": r["epoch"], "time_s": r["time_s"],
-                   **{f"{lv}_{k}_r11": float(r["metrics"][lv]["Car"][k]["r11"]) for lv in LEVELS for k in KINDS}}
+                   **{f"{lv}_{k}_r11": v["r11"] for k, levels in _figures(r["metrics"], ("r11",)).items() for lv, v in levels.items()}}
                   for r in val_rec],
         "loss": [{"step": r["step"], "total": (r.get("loss") or {}).get("total"),
                   **{f"loss_{k}": v for k, v in (r.get("loss") or {}).items() if k != "total"}} for r in train_rec],
@@ -331,7 +322,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args = parser.parse_args(argv)
     try:
         args.func(args)
-    except BenchError as err:
+    except (BenchError, MvfanError) as err:
         print(f"astyx: error: {err}", file=sys.stderr)
         return 2
     return 0
