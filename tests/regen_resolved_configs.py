@@ -1,14 +1,15 @@
-"""Write tests/data/resolved_configs/NAME.yaml: the resolved form of each built-in config.
+"""Write tests/data/resolved_configs/NAME.yaml: the resolved form of each config the project ships.
 
-tests/test_builtin_configs.py compares every built-in, field by field, with these files, so that a
-change to the YAML in mvfan/configs/ that changes what a built-in resolves to fails a test. When a
-change is meant (a new field, a new default), regenerate only what it is meant to change:
+NAME is a built-in config (mvfan/configs/NAME.yaml) or benchmarks/astyx_configs/NAME.yaml (the configs
+docs/results.md was trained with). tests/test_builtin_configs.py compares each, field by field, with
+these files, so that a change to a YAML file that changes what a shipped config resolves to fails a
+test. When a change is meant (a new field, a new default), regenerate only what it is meant to change:
 
     python tests/regen_resolved_configs.py --fields train.precision,train.new_field
         update only these key paths in every fixture (added, changed or removed) and refuse any
         other difference, which the change did not mean
     python tests/regen_resolved_configs.py vod_mvfan
-        write the named fixtures from scratch (a new built-in)
+        write the named fixtures from scratch (a new config)
     python tests/regen_resolved_configs.py
         write every fixture from scratch
 
@@ -27,6 +28,14 @@ import yaml
 from mvfan.config import builtin_config_names, config_to_dict, dump_config, load_config
 
 FIXTURES = Path(__file__).resolve().parent / "data" / "resolved_configs"
+BENCHMARK_CONFIGS = Path(__file__).resolve().parents[1] / "benchmarks" / "astyx_configs"
+
+
+def shipped_configs() -> Dict[str, str]:
+    """Fixture name -> what :func:`load_config` is given: the built-in names, the benchmark configs' paths."""
+    configs = {name: name for name in builtin_config_names()}
+    configs.update({p.stem: str(p) for p in sorted(BENCHMARK_CONFIGS.glob("*.yaml"))})
+    return configs
 
 
 def leaves(value: Any, path: str = "") -> Iterator[Tuple[str, Any]]:
@@ -62,22 +71,26 @@ def _selected(path: str, fields: Sequence[str]) -> bool:
 def update_fields(name: str, fields: Sequence[str]) -> str:
     """The fixture of ``name`` with only ``fields`` taken from today's resolution; other changes refused."""
     old = yaml.safe_load((FIXTURES / f"{name}.yaml").read_text(encoding="utf-8"))
-    new = config_to_dict(load_config(name))
+    new = config_to_dict(load_config(shipped_configs()[name]))
     unmeant = [line for line in field_differences(old, new) if not _selected(line.partition(":")[0], fields)]
     if unmeant:
         raise SystemExit(f"{name}: differences outside --fields {','.join(fields)}:\n  " + "\n  ".join(unmeant))
-    return dump_config(load_config(name))
+    return dump_config(load_config(shipped_configs()[name]))
 
 
 def main(argv: Sequence[str] = ()) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("names", nargs="*", help="built-in configs to write from scratch (default: all)")
+    parser.add_argument("names", nargs="*", help="configs to write from scratch (default: all)")
     parser.add_argument("--fields", default="", help="comma-separated key paths: update only these in every fixture")
     args = parser.parse_args(argv)
     fields = [f.strip() for f in args.fields.split(",") if f.strip()]
-    names = args.names or builtin_config_names()
+    configs = shipped_configs()
+    names = args.names or list(configs)
+    unknown = [name for name in names if name not in configs]
+    if unknown:
+        raise SystemExit(f"not a shipped config: {', '.join(unknown)}; shipped: {', '.join(configs)}")
     FIXTURES.mkdir(parents=True, exist_ok=True)
-    texts = {name: update_fields(name, fields) if fields else dump_config(load_config(name)) for name in names}
+    texts = {name: update_fields(name, fields) if fields else dump_config(load_config(configs[name])) for name in names}
     for name, text in texts.items():  # written only once every name passed
         (FIXTURES / f"{name}.yaml").write_text(text, encoding="utf-8")
         print(f"wrote {FIXTURES / name}.yaml")
