@@ -11,24 +11,22 @@ channel counts) are properties of :class:`Config`. A new stage is a new section.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Literal, Mapping, Optional, Sequence, Tuple
 
 import yaml
 
-from mvfan.config_engine import FieldError, apply_override, parse_angle, read_yaml, to_dataclass, to_plain
+from mvfan.config_engine import FieldError, apply_override, parse_angle, read_yaml, section_keys, to_dataclass, to_plain
+from mvfan.config_files import CONFIG_DIR, ConfigSource, builtin_config_names, commented_dump, read_config_source, resolve_config_path
 from mvfan.errors import ConfigError, PathLike
 from mvfan.structures import GridSpec
 
 __all__ = [
     "AugmentConfig", "Config", "DataConfig", "GridConfig", "ModelConfig", "TrainConfig", "CONFIG_DIR", "builtin_config_names", "builtin_config_summary",
-    "config_from_dict", "config_to_dict", "dump_config", "load_config", "parse_angle", "read_yaml", "save_config",
+    "commented_config", "config_differences", "config_from_dict", "config_to_dict", "dump_config", "load_config", "parse_angle", "read_yaml",
+    "save_config",
 ]
-
-CONFIG_DIR = Path(__file__).resolve().parent / "configs"
-
 
 # --------------------------------------------------------------------------- stage sections
 
@@ -370,27 +368,12 @@ def _check_range(key: str, values: Sequence[float], axes: Sequence[str]) -> None
 # --------------------------------------------------------------------------- public API
 
 
-def builtin_config_names() -> List[str]:
-    """Names of the configs shipped in ``mvfan/configs`` (``vod``, ``astyx``, ...)."""
-    return sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
-
-
 def builtin_config_summary(name: str) -> str:
     """The first comment line of a built-in config: what it is for."""
-    for line in _resolve(name).read_text(encoding="utf-8").splitlines():
+    for line in resolve_config_path(name).read_text(encoding="utf-8").splitlines():
         if line.startswith("#"):
             return line.lstrip("# ").strip()
     return ""
-
-
-def _resolve(path_or_name: PathLike) -> Path:
-    text = os.fspath(path_or_name)
-    if "/" in text or os.sep in text or text.endswith((".yaml", ".yml")):
-        return Path(text)
-    names = builtin_config_names()
-    if text not in names:
-        raise ConfigError(f"unknown built-in config {text!r}; built-in configs: {', '.join(names)} (or give a .yaml path)")
-    return CONFIG_DIR / f"{text}.yaml"
 
 
 def config_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Config:
@@ -423,15 +406,49 @@ def load_config(path_or_name: PathLike, overrides: Sequence[str] = ()) -> Config
 
     Args:
         path_or_name: a path to a YAML file, or a name without ``/`` and without ``.yaml``
-            that names a file of :func:`builtin_config_names`.
+            that names a file of :func:`builtin_config_names`. The file may start from others
+            (``base:``, docs/config.md).
         overrides: ``"a.b=value"`` strings, applied in order before the config is built.
     """
-    path = _resolve(path_or_name)
-    raw = read_yaml(path)
+    return _load(path_or_name, overrides, comments=False)[0]
+
+
+def commented_config(path_or_name: PathLike, overrides: Sequence[str] = ()) -> str:
+    """:func:`dump_config` of :func:`load_config`, with the comment of each section and field.
+
+    A field's comment is the one written above it in the file its value stands in (or in a base,
+    where that file gives none). Comments aside, the text is the one :func:`dump_config` gives.
+    """
+    cfg, src = _load(path_or_name, overrides, comments=True)
+    return commented_dump(dump_config(cfg), src)
+
+
+def _load(path_or_name: PathLike, overrides: Sequence[str], comments: bool) -> Tuple[Config, ConfigSource]:
+    path = resolve_config_path(path_or_name)
+    src = read_config_source(path, Config, comments)
     for text in overrides:
-        apply_override(Config, raw, text)
-    source = str(path) + (" (with --set overrides)" if overrides else "")
-    return config_from_dict(raw, source)
+        apply_override(Config, src.raw, text)
+    notes = (["its bases"] if src.bases else []) + (["--set overrides"] if overrides else [])
+    source = str(path) + (f" (with {' and '.join(notes)})" if notes else "")
+    return config_from_dict(src.raw, source), src
+
+
+def config_differences(a: Config, b: Config) -> List[Tuple[str, Any, Any]]:
+    """``(section.field, value in a, value in b)`` for each field where two configs differ, in field order.
+
+    Values are plain data (:func:`config_to_dict`); a section that only one config has (``model``)
+    gives each of its fields, with None on the side that lacks it.
+    """
+    plain_a, plain_b = config_to_dict(a), config_to_dict(b)
+    differences = []
+    for section in section_keys(Config):
+        fields_a, fields_b = plain_a.get(section), plain_b.get(section)
+        for key in fields_a or fields_b or {}:
+            value_a = None if fields_a is None else fields_a[key]
+            value_b = None if fields_b is None else fields_b[key]
+            if value_a != value_b:
+                differences.append((f"{section}.{key}", value_a, value_b))
+    return differences
 
 
 def config_to_dict(cfg: Config) -> Dict[str, Any]:

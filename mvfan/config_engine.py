@@ -173,6 +173,26 @@ def to_dataclass(cls: Type[T], value: Any, path: str, source: str) -> T:
         raise _error(source, _join(path, exc.key), exc.detail) from None
 
 
+def check_partial(cls: type, value: Any, path: str, source: str) -> None:
+    """Check the fields a mapping gives for the section ``cls`` (keys and types), not that it is complete.
+
+    A file with a ``base:`` gives some fields of a section; checks across fields and missing keys wait
+    for the whole merged config.
+    """
+    if not isinstance(value, Mapping):
+        raise _error(source, path, f"expected a mapping of {cls.__name__} fields, got {describe(value)}")
+    hints, valid = get_type_hints(cls), section_keys(cls)
+    for key, item in value.items():
+        if key not in valid:
+            raise _unknown_key(key, valid, path, source)
+        _convert(hints[key], item, _join(path, key), source)
+
+
+def unknown_key(key: Any, valid: Sequence[str], path: str, source: str) -> ConfigError:
+    """The error for a key that is not in ``valid``, with the closest valid key as a hint."""
+    return _unknown_key(key, valid, path, source)
+
+
 def to_plain(value: Any) -> Any:
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         return {f.name: to_plain(getattr(value, f.name)) for f in dataclasses.fields(value) if f.init}
@@ -303,6 +323,11 @@ def read_yaml(path: PathLike) -> Dict[str, Any]:
 
     Whatever an untrusted file holds, every failure is a ConfigError naming the file.
     """
+    return read_yaml_text(path)[1]
+
+
+def read_yaml_text(path: PathLike) -> Tuple[str, Dict[str, Any]]:
+    """The text of a YAML file and its raw mapping, as :func:`read_yaml` reads it."""
     source = os.fspath(path)
     try:
         text = Path(path).read_text(encoding="utf-8")
@@ -313,4 +338,4 @@ def read_yaml(path: PathLike) -> Dict[str, Any]:
     data = safe_load_yaml(text, source, check_duplicates=True)
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: expected a mapping of sections at the top level, got {describe(data)}")
-    return data
+    return text, data

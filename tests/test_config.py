@@ -199,7 +199,7 @@ def test_unknown_key_lists_valid_keys(tmp_path: Path) -> None:
 def test_unknown_top_level_key(tmp_path: Path) -> None:
     raw = vod_raw()
     raw["trian"] = {}
-    with pytest.raises(ConfigError, match=r"unknown key 'trian' \(did you mean 'train'\?\); valid keys at the top level: data, grid, augment, model, train"):
+    with pytest.raises(ConfigError, match=r"unknown key 'trian' \(did you mean 'train'\?\); valid keys at the top level: data, grid, augment, model, train, base$"):
         load_config(write(tmp_path, raw))
 
 
