@@ -37,6 +37,18 @@ def test_a_field_is_replaced_whole(tmp_path):
     assert load_config(path).data.feature_norm == {"rcs": (0.0, 1.0)}  # not merged with vod's v_r and v_r_comp
 
 
+def test_bases_are_merged_and_relative_paths_are_relative_to_the_file(tmp_path, monkeypatch):
+    write(tmp_path, "parts/schedule.yaml", "train:\n  epochs: 3\n  batch_size: 2\n")
+    write(tmp_path, "parts/switches.yaml", "model:\n  multi_view: false\n  positional_map: false\n  radar_assisted: true\n")
+    path = write(tmp_path, "cfgs/my.yaml", "base: [vod, ../parts/schedule.yaml, ../parts/switches.yaml, "
+                 f"{CONFIG_DIR}/parts/vod_anchors.yaml]\ntrain:\n  batch_size: 4\n")
+    monkeypatch.chdir(PROJECT / "docs")  # paths in base: do not depend on the working folder
+    cfg = load_config(path)
+    assert (cfg.train.epochs, cfg.train.batch_size, cfg.model.radar_assisted, cfg.model.knn_k) == (3, 4, True, 16)
+    assert cfg.model.anchor_z_m == load_config("vod_mvfan").model.anchor_z_m
+    assert cfg.train.lr == 0.003  # the default: no base writes the recipe here
+
+
 def test_every_builtin_can_be_derived_from(tmp_path):
     for name in builtin_config_names():
         assert load_config(write(tmp_path, f"from_{name}.yaml", f"base: {name}\n")) == load_config(name)
@@ -75,6 +87,38 @@ def test_errors_name_the_file_and_the_key(tmp_path, text, message):
         load_config(write(tmp_path, "my.yaml", text))
 
 
+def test_an_error_in_a_base_names_the_base(tmp_path):
+    write(tmp_path, "part.yaml", "train:\n  epochs: 3\n  lr: fast\n")
+    with pytest.raises(ConfigError, match=r"part.yaml: train.lr: expected a number or an angle such as pi/1280, got 'fast'"):
+        load_config(write(tmp_path, "my.yaml", "base: [vod_mvfan, part.yaml]\n"))
+    write(tmp_path, "part.yaml", "trian:\n  epochs: 3\n")
+    with pytest.raises(ConfigError, match=r"part.yaml: unknown key 'trian' \(did you mean 'train'\?\)"):
+        load_config(write(tmp_path, "my.yaml", "base: [vod_mvfan, part.yaml]\n"))
+    write(tmp_path, "part.yaml", "train:\n  epochs: 3\n")
+    with pytest.raises(ConfigError, match=r"my.yaml: base: train.epochs is set by both .*recipe.yaml and .*part.yaml"):
+        load_config(write(tmp_path, "my.yaml", "base: [vod_mvfan, part.yaml]\n"))
+
+
+def test_a_merged_config_must_be_complete(tmp_path):
+    path = write(tmp_path, "my.yaml", f"base: [vod, {CONFIG_DIR}/parts/model.yaml]\n")
+    with pytest.raises(ConfigError, match=r"my.yaml \(with its bases\): model: missing required key\(s\): multi_view, positional_map, "
+                                          r"radar_assisted, anchor_sizes_m"):
+        load_config(path)
+
+
+def test_two_levels_of_bases_at_most(tmp_path):
+    write(tmp_path, "one.yaml", "base: vod_mvfan\ntrain:\n  epochs: 40\n")  # one -> vod_mvfan -> vod, parts
+    assert load_config(tmp_path / "one.yaml").train.epochs == 40
+    write(tmp_path, "two.yaml", "base: one.yaml\ntrain:\n  epochs: 20\n")
+    with pytest.raises(ConfigError, match=r"two.yaml: base: too deep: two.yaml -> one.yaml -> vod_mvfan.yaml -> vod, parts/vod_anchors.yaml, "
+                                          r".*; a base may have a base, but that one may not"):
+        load_config(tmp_path / "two.yaml")
+    write(tmp_path, "a.yaml", "base: b.yaml\n")
+    write(tmp_path, "b.yaml", "base: a.yaml\n")
+    with pytest.raises(ConfigError, match=r"b.yaml: base: 'a.yaml' leads back to a file that derives from it: a.yaml -> b.yaml -> a.yaml"):
+        load_config(tmp_path / "a.yaml")
+
+
 def test_a_derived_file_through_the_command_line_is_one_line_with_status_2(tmp_path, capsys):
     path = write(tmp_path, "my.yaml", "base: vod_mvfa\n")
     assert main(["config", str(path)]) == 2
@@ -111,6 +155,21 @@ def test_every_comment_of_the_builtin_files_reaches_a_resolved_config():
         assert not lost, (path.name, lost)
 
 
+def test_each_field_keeps_the_comment_of_the_file_it_stands_in(tmp_path):
+    text = commented_config("vod_pp_mv")
+    assert text.startswith("# Ablation PP + MV") and "# Resolved from vod_pp_mv.yaml (base: vod, parts/vod_anchors.yaml" in text
+    assert "  # Ablation switches (paper Tables 4 and 5; docs/design.md). positional_map needs multi_view.\n  multi_view: true\n" in text
+    assert "  # Target assignment on BEV IoU: positive at or above matched_iou, background below unmatched_iou.\n  matched_iou:" in text
+    assert "  # Peak learning rate, AdamW weight decay, global gradient-norm clip (0: none).\n  lr: 0.003\n" in text
+    path = write(tmp_path, "my.yaml", "base: vod_mvfan\ntrain:\n  # Smaller steps.\n  lr: 0.001\n  weight_decay: 0.0\n")
+    text = commented_config(path)
+    assert "  # Smaller steps.\n  lr: 0.001\n  weight_decay: 0.0\n" in text  # the file's comment replaces the base's
+    assert "global gradient-norm clip" not in text
+    assert "  # Stop after this many optimizer steps" in text  # a field the file does not set keeps its comment
+    vod = commented_config("vod")
+    assert "# Not written in the file or its bases: the defaults (docs/config.md).\ntrain:\n" in vod and "model:" not in vod
+
+
 # --------------------------------------------------------------------------- --diff
 
 
@@ -141,3 +200,16 @@ def test_config_diff_on_the_command_line(capsys, tmp_path):
 
 
 # --------------------------------------------------------------------------- the documented example
+
+
+def test_the_example_in_docs_config_md_loads(tmp_path):
+    doc = (PROJECT / "docs" / "config.md").read_text(encoding="utf-8")
+    section = doc[doc.index("## Deriving a config"):]
+    example = re.search(r"```yaml\n(.*?)```", section, re.S).group(1)
+    cfg = load_config(write(tmp_path, "my_vod.yaml", example))
+    raw = yaml.safe_load(example)
+    assert raw["base"] == "vod_mvfan" and cfg.data.num_scans == raw["data"]["num_scans"] != 1
+    assert config_differences(load_config("vod_mvfan"), cfg) == [
+        (f"{section}.{key}", config_to_dict(load_config("vod_mvfan"))[section][key], value)
+        for section in ("data", "train") for key, value in raw.get(section, {}).items()
+    ]

@@ -28,7 +28,7 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from conftest import ASTYX_ROOT
-from mvfan.config import CONFIG_DIR, Config, dump_config, load_config
+from mvfan.config import Config, commented_config, dump_config, load_config
 from mvfan.data.astyx import AstyxDataset, read_astyx_calibration
 from mvfan.data.kitti_format import parse_vod_calib
 from mvfan.data.vod import VodDataset
@@ -376,9 +376,13 @@ def yaml_corruption(draw, text: str) -> bytes:
     return "\n".join(lines).encode("utf-8")
 
 
-@pytest.mark.parametrize("name", ["vod_mvfan", "astyx_pointpillars"])
+_DERIVED = Path(__file__).resolve().parents[1] / "benchmarks" / "astyx_configs" / "astyx_pp_fa_2ep.yaml"
+
+
+@pytest.mark.parametrize("name", ["vod_mvfan", "astyx_pointpillars", "derived"])
 def test_yaml_config(name, tmp_path):
-    text = (CONFIG_DIR / f"{name}.yaml").read_text(encoding="utf-8")
+    # Whole files as `mvfan config` prints them (flat, commented), and a file with a base: (a built-in by name).
+    text = _DERIVED.read_text(encoding="utf-8") if name == "derived" else commented_config(name)
     path = tmp_path / "fuzzed.yaml"
     outcomes: Counter = Counter()
     examples = [  # each once let another exception type escape
@@ -390,7 +394,10 @@ def test_yaml_config(name, tmp_path):
         re.sub(r"epochs: \S+", 'epochs: !!int ""', text).encode(),  # IndexError inside PyYAML
         re.sub(r"point_range_m: .*", "point_range_m: [-1.0e+308, -1.0e+308, -3.0, 1.0e+308, 1.0e+308, 2.0]", text).encode(),
         ("data: " + "[" * 5000 + "\n").encode(),  # RecursionError
+        re.sub(r"base: \S+", "base: " + "x/" * 3000 + ".yaml", text).encode(),  # OSError: file name too long
+        re.sub(r"base: \S+", lambda m: 'base: "a\\0.yaml"', text).encode(),  # ValueError: embedded null byte
     ]
+    examples = [data for data in examples if data != text.encode()]  # what applies to this text
 
     def property_holds(data: bytes) -> None:
         path.write_bytes(data)

@@ -23,7 +23,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from conftest import write_split
-from mvfan.config import CONFIG_DIR, config_to_dict, load_config
+from mvfan.config import CONFIG_DIR, commented_config, config_to_dict, load_config
 from mvfan.data.astyx import AstyxDataset
 from mvfan.data.vod import VOD_DETECTION_CLASSES, VOD_REFERENCE_CALIB, VodDataset
 from mvfan.engine import checkpoint as ckpt
@@ -98,7 +98,7 @@ _SAFE_TAGS = {t.rsplit(":", 1)[-1] for t in yaml.SafeLoader.yaml_constructors if
 def test_any_unknown_tag_is_a_config_error(tmp_path, name, prefix, line):
     if prefix == "!!" and name in _SAFE_TAGS:
         name = "not_" + name
-    lines = (CONFIG_DIR / "vod_mvfan.yaml").read_text(encoding="utf-8").split("\n")
+    lines = commented_config("vod_mvfan").split("\n")  # the whole config, flat (mvfan/configs/vod_mvfan.yaml has a base:)
     values = [i for i, text in enumerate(lines) if re.match(r"^\s*[a-z_]+: \S", text)]
     i = values[line % len(values)]
     key, _, value = lines[i].partition(": ")

@@ -1,5 +1,5 @@
-# Astyx HiRes2019, radar only: data and grids (the paper's Table 1) for simulate / inspect; the models are astyx_mvfan, astyx_pointpillars, astyx_pp_mv, astyx_pp_fa.
-# Every field is written out; `mvfan` refuses unknown keys. See docs/config.md.
+# Astyx HiRes2019, radar only: data, grids (the paper's Table 1) and augmentation; alone for simulate / inspect.
+# The base of the Astyx model configs (astyx_*); every field is written out. See docs/config.md.
 
 data:
   # Dataset format: vod or astyx.
@@ -31,7 +31,7 @@ grid:
   cylinder_range: [0.0, 0.0, -3.0, 100.6, pi, 1.0]
   # Cylinder cell: rho (m), phi (rad), z (m). One rho cell; 1280 x 100 (phi x z) pillars.
   cylinder_cell: [100.6, pi/1280, 0.04]
-  # BEV cell: x, y, z (m) over data.point_range_m; 624 x 496 pillars.
+  # BEV cell: x, y, z (m) over data.point_range_m; 624 x 496 pillars on the Astyx range.
   bev_cell_m: [0.16, 0.16, 4.0]
 
 augment:

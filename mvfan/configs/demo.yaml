@@ -1,134 +1,38 @@
 # MVFAN at reduced size (25.6 m x 25.6 m, narrow layers) for `mvfan demo`: minutes of bf16 training on a CPU.
-# Every field is written out; `mvfan` refuses unknown keys. See docs/config.md.
+# vod_mvfan's bases with a quarter of the area, every width halved or quartered and a demo-sized run;
+# `mvfan config demo` prints it whole, `mvfan config vod_mvfan --diff demo` what it changes.
+base: [vod, parts/vod_anchors.yaml, parts/model.yaml, parts/recipe.yaml]
 
 data:
-  # Dataset format: vod or astyx.
-  dataset: vod
-  # Point columns as stored in radar/velodyne/*.bin (float32 x N x 7); x, y, z in metres, radar frame.
-  # rcs: radar cross-section (dBsm); v_r: relative radial velocity (m/s); v_r_comp: ego-motion
-  # compensated radial velocity (m/s); time: scan index (0 = current scan).
-  point_features: [x, y, z, rcs, v_r, v_r_comp, time]
-  # Radar-assisted features R of the paper: absolute Doppler, relative Doppler, reflectivity.
-  radar_features: [v_r_comp, v_r, rcs]
-  # Detected and evaluated classes, in the order of the head's outputs.
-  classes: [Car, Pedestrian, Cyclist]
-  # Demo: half the VoD range in x and y (a quarter of the area). Point range = BEV range: x_min, y_min, z_min, x_max, y_max, z_max (m). Points outside are dropped.
+  # Demo: half the VoD range in x and y (a quarter of the area), 160 x 160 BEV pillars.
+  # Point range = BEV range: x_min, y_min, z_min, x_max, y_max, z_max (m). Points outside are dropped.
   point_range_m: [0.0, -12.8, -3.0, 25.6, 12.8, 2.0]
-  # Dataset root: the folder holding ImageSets/ and training/, or the VoD top folder
-  # (then num_scans picks radar, radar_3frames or radar_5frames). Empty: given on the command line.
-  root: ""
-  # Accumulated radar scans: 1, 3 or 5.
-  num_scans: 1
-  # Split names (files listing frame ids).
-  train_split: train
-  val_split: val
-  # Keep only points that project into the camera image (the VoD PointPillars recipe).
-  camera_view_filter: true
-  # Per-column (mean, std) normalisation from the VoD recipe; x, y, z and time stay unnormalised.
-  feature_norm:
-    rcs: [-13.0, 14.0]
-    v_r: [-3.0, 8.0]
-    v_r_comp: [-0.1, 6.0]
 
 grid:
-  # Cylinder range: rho_min, phi_min, z_min, rho_max, phi_max, z_max (m, rad, m);
-  # phi = atan2(y, x) + pi/2, so the forward half-plane is [0, pi].
+  # Cylinder range: rho_min, phi_min, z_min, rho_max, phi_max, z_max (m, rad, m); demo: rho up to the
+  # corner of the smaller BEV range.
   cylinder_range: [0.0, 0.0, -3.0, 36.2, pi, 2.0]
   # Cylinder cell: rho (m), phi (rad), z (m). Demo: one rho cell; 320 x 25 (phi x z) pillars.
   cylinder_cell: [36.2, pi/320, 0.2]
-  # BEV cell: x, y, z (m) over data.point_range_m; 160 x 160 pillars.
-  bev_cell_m: [0.16, 0.16, 5.0]
-
-augment:
-  # Probability of a flip about the x axis (y -> -y, yaw -> -yaw).
-  flip_y_prob: 0.5
-  # Global scaling factor range of positions and boxes (velocities unchanged).
-  scale_range: [0.95, 1.05]
-  # Shuffle the order of each frame's points.
-  shuffle_points: true
 
 model:
-  # Ablation switches (paper Tables 4 and 5; docs/design.md). positional_map needs multi_view.
+  # MVFAN: every part on (paper Tables 4 and 5; docs/design.md).
   multi_view: true
   positional_map: true
   radar_assisted: true
-  # Anchors per class of data.classes: (l, w, h) in metres, and the z of the anchor centre:
-  # object bottoms sit near z = -0.7 m in the VoD radar frame; centre = bottom + h / 2.
-  anchor_sizes_m: [[3.9, 1.6, 1.56], [0.8, 0.6, 1.73], [1.76, 0.6, 1.73]]
-  anchor_z_m: [0.08, 0.165, 0.165]
-  anchor_rotations: [0.0, pi/2]
-  # Target assignment on BEV IoU: positive at or above matched_iou, background below unmatched_iou.
-  matched_iou: [0.6, 0.5, 0.5]
-  unmatched_iou: [0.45, 0.35, 0.35]
-  # Demo: every width halved or quartered. Pillar feature nets and the per-view ResNets (one BasicBlock per stride).
-  max_points_per_pillar: 10
+  # Demo: every width halved or quartered.
   pfn_channels: 32
   view_channels: 32
-  view_strides: [1, 2, 4]
-  # kNN centres (Positional Map and radar blocks) and the positional-encoding width d.
-  knn_k: 16
   pm_channels: 32
-  # Radar Feature Assisted backbone: blocks (each doubles the width) and the FPS keep ratio.
-  fa_blocks: 3
-  fa_sample_ratio: 0.5
-  # PointPillars 2D backbone.
   backbone_layer_nums: [1, 2, 2]
-  backbone_layer_strides: [2, 2, 2]
   backbone_filters: [32, 64, 128]
-  backbone_upsample_strides: [1, 2, 4]
   backbone_upsample_filters: [64, 64, 64]
-  # L_total = cls L_cls + ax L_ax + loc L_loc + dir L_dir + dir_cls (direction classifier).
-  weight_cls: 1.0
-  weight_ax: 1.0
-  weight_loc: 2.0
-  weight_dir: 0.2
-  weight_dir_cls: 0.2
-  # Decoding: score threshold, rotated NMS (BEV IoU, per class), boxes kept before / after NMS.
-  score_threshold: 0.1
-  nms_iou_threshold: 0.01
-  nms_pre_max: 1000
-  max_detections: 500
 
 train:
-  # The paper's recipe (Sec. 4.3) with a demo-sized run: 600 steps of batch 4, bf16 autocast,
-  # validation only at the end, frames loaded in the main process.
-  epochs: 80
-  # Stop after this many optimizer steps (0: no cap); the schedule then spans the capped run.
+  # Demo: a run of 600 steps of batch 4 (the schedule spans them), bf16 autocast, validation only at
+  # the end, frames loaded in the main process.
   max_steps: 600
-  # Frames per optimizer step over all processes; micro_batch_size > 0 accumulates gradients
-  # over micro-batches of that many frames (0: the whole per-process batch at once).
   batch_size: 4
-  micro_batch_size: 0
-  # Peak learning rate, AdamW weight decay, global gradient-norm clip (0: none).
-  lr: 0.003
-  weight_decay: 0.01
-  grad_clip_norm: 10.0
-  # One-cycle shape: warm-up share, start at lr / div_factor, end at lr / div_factor / final_div_factor;
-  # beta1 cycles between momentum_range (base, max) against the learning rate.
-  pct_start: 0.4
-  div_factor: 10.0
-  final_div_factor: 10000.0
-  momentum_range: [0.85, 0.95]
-  # fp32, bf16 (autocast; fast on CPUs with AMX and on recent GPUs) or fp16 (CUDA AMP).
   precision: bf16
-  # DataLoader workers per process; seed of weights, frame order and augmentations.
   num_workers: 0
-  seed: 0
-  # Validate every N epochs (0: only at the end; the run always validates after its last step).
   eval_every_epochs: 0
-  # Resumable checkpoint every N steps as well as at epoch ends (0: epoch ends only).
-  checkpoint_every_steps: 200
-  # Training record (losses, lr) every N steps.
-  log_every_steps: 10
-  # Recompute BatchNorm statistics over N training micro-batches before each validation (0: off).
-  precise_bn_batches: 16
-  # Validation figure that picks checkpoints/best.pt; empty: the dataset's headline
-  # (VoD entire_area.mAP.3d.r11, Astyx moderate.Car.3d.r11).
-  best_metric: ""
-  # Frames the start-up check finds unusable (listed twice, files missing or unreadable): false stops
-  # with the list, true trains and validates on the other frames (mvfan train --skip-bad-frames).
-  # Frames without points or labels are legitimate radar data and always take part.
-  skip_bad_frames: false
-  # Steps with a non-finite loss or gradient skip their update; stop (checkpoint saved) after this
-  # many in a row (0: never stop).
-  max_nonfinite_steps: 20

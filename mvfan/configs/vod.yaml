@@ -1,5 +1,5 @@
-# View-of-Delft (VoD), radar only: data and grids (the paper's Table 1) for simulate / inspect; the models are vod_mvfan, vod_pointpillars, ...
-# Every field is written out; `mvfan` refuses unknown keys. See docs/config.md.
+# View-of-Delft (VoD), radar only: data, grids (the paper's Table 1) and augmentation; alone for simulate / inspect.
+# The base of the VoD model configs (vod_*, demo); every field is written out. See docs/config.md.
 
 data:
   # Dataset format: vod or astyx.
@@ -36,7 +36,7 @@ grid:
   cylinder_range: [0.0, 0.0, -3.0, 72.4, pi, 2.0]
   # Cylinder cell: rho (m), phi (rad), z (m). One rho cell; 1280 x 100 (phi x z) pillars.
   cylinder_cell: [72.4, pi/1280, 0.05]
-  # BEV cell: x, y, z (m) over data.point_range_m; 320 x 320 pillars.
+  # BEV cell: x, y, z (m) over data.point_range_m; 320 x 320 pillars on the VoD range.
   bev_cell_m: [0.16, 0.16, 5.0]
 
 augment:
