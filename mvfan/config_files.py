@@ -117,7 +117,7 @@ def _read(path: Path, root: type, comments: bool, chain: Tuple[Path, ...]) -> Co
         for (section, field), where in base.origin.items():
             if (section, field) in merged_origin:
                 raise ConfigError(f"{source}: base: {section}.{field} is set by both {merged_origin[section, field]} and {where}; "
-                                  "bases must not set the same field (set it in one of them, or in this file)")
+                                  "bases must not set the same field: keep one as a base and write what you need of the other in this file")
             merged.setdefault(section, {})[field] = base.raw[section][field]
             merged_origin[section, field] = where
         merged_notes.update(base.comments)

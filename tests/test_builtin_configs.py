@@ -101,3 +101,15 @@ def test_a_derived_file_writes_no_value_its_bases_give(name, tmp_path):
 def write_yaml(path: Path, data) -> Path:
     path.write_text(yaml.safe_dump(data), encoding="utf-8")
     return path
+
+
+def test_the_package_ships_every_config_file():
+    """pyproject's package-data covers mvfan/configs/parts/ too: an installed mvfan finds the bases."""
+    import fnmatch
+    import re
+
+    pyproject = (CONFIG_DIR.parents[1] / "pyproject.toml").read_text(encoding="utf-8")
+    globs = re.findall(r'"([^"]+)"', re.search(r"\[tool.setuptools.package-data\]\nmvfan = \[(.*)\]", pyproject).group(1))
+    for path in CONFIG_DIR.rglob("*.yaml"):
+        relative = path.relative_to(CONFIG_DIR.parent).as_posix()
+        assert any(fnmatch.fnmatch(relative, g) and relative.count("/") == g.count("/") for g in globs), relative
