@@ -310,3 +310,14 @@ def test_perturbed_detections_on_real_astyx(astyx_root, tmp_path):
     read = read_astyx_dir(tmp_path, ids)
     assert sum(len(v) for v in read.values()) == summary.detections
     assert summary.kept + summary.missed == sum(o.classname == "Car" for i in ids for o in AstyxDataset(astyx_root, "dev_val").load_objects(i))
+
+
+def test_dontcare_rows_in_detection_files_need_no_score(tmp_path):
+    dontcare = "DontCare -1 -1 -10 97.8 445.1 154.9 513.2 -1 -1 -1 -1000 -1000 -1000 -10"
+    (tmp_path / "00001.txt").write_text(GOOD + "\n" + dontcare + "\n" + dontcare + " 0.5\n")
+    objects = read_kitti_dir(tmp_path, require_score=True)["00001"]
+    assert [(o.type, o.score) for o in objects] == [("Car", 0.9), ("DontCare", None), ("DontCare", 0.5)]
+    # Any other 15-field line in a detection file still lacks its score.
+    (tmp_path / "00001.txt").write_text(" ".join(GOOD.split()[:15]) + "\n")
+    with pytest.raises(DataFormatError, match="missing the score"):
+        read_kitti_dir(tmp_path, require_score=True)

@@ -238,3 +238,39 @@ def test_values_beyond_float32_are_refused(vod_root):
     path.write_text(" ".join(fields) + "\n")
     with pytest.raises(DataFormatError, match=r"00001\.txt: object 1 of the file: y is out of the float32 range"):
         VodDataset(vod_root, "train")[0]
+
+
+# A standard KITTI DontCare row (the example): truncation, occlusion and alpha unknown, placeholder box.
+DONTCARE_ROW = "DontCare -1 -1 -10 97.8 445.1 154.9 513.2 -1 -1 -1 -1000 -1000 -1000 -10"
+
+
+def test_dontcare_rows_are_read_as_the_official_code_reads_them():
+    (obj,) = parse_kitti_labels("l.txt", DONTCARE_ROW + "\n")
+    assert (obj.type, obj.f2, obj.occluded, obj.alpha) == ("DontCare", "-1", -1, -10.0)
+    assert obj.bbox == (97.8, 445.1, 154.9, 513.2) and (obj.h, obj.w, obj.l) == (-1.0, -1.0, -1.0)
+    assert obj.location == (-1000.0, -1000.0, -1000.0) and obj.rotation_y == -10.0 and obj.score is None
+
+
+@pytest.mark.parametrize("line, match", [
+    # Only DontCare rows may carry the placeholders; on every other row they keep today's errors.
+    ("Car -1 -1 -10 97.8 445.1 154.9 513.2 -1 -1 -1 -1000 -1000 -1000 -10",
+     r"line 1, field 'occluded': expected an occlusion level 0, 1, 2 \(or 3\), got '-1'"),
+    ("Car -1 0 -10 97.8 445.1 154.9 513.2 -1 -1 -1 -1000 -1000 -1000 -10", r"line 1, field 'h': expected a positive size"),
+    ("dontcare -1 -1 -10 97.8 445.1 154.9 513.2 -1 -1 -1 -1000 -1000 -1000 -10", r"line 1, field 'occluded'"),
+    # DontCare rows still need finite numbers and a known occlusion code.
+    ("DontCare -1 -1 -10 97.8 nan 154.9 513.2 -1 -1 -1 -1000 -1000 -1000 -10", r"line 1, field 'y1': expected a finite number"),
+    ("DontCare -1 5 -10 97.8 445.1 154.9 513.2 -1 -1 -1 -1000 -1000 -1000 -10", r"line 1, field 'occluded'"),
+])
+def test_placeholders_are_valid_on_dontcare_rows_only(line, match):
+    with pytest.raises(DataFormatError, match=match):
+        parse_kitti_labels("l.txt", line + "\n")
+
+
+def test_dontcare_rows_in_vod_labels_are_kept_for_evaluation_only(vod_root):
+    label = vod_root / "training" / "label_2" / "00001.txt"
+    label.write_text(label.read_text() + DONTCARE_ROW + "\n")
+    ds = VodDataset(vod_root, "train")
+    assert [o.type for o in ds.load_labels("00001", keep_dontcare=True)] == ["Car", "DontCare"]
+    assert [o.type for o in ds.load_labels("00001")] == ["Car"]
+    frame = ds[0]  # training sees the objects only
+    assert frame.class_names == ("Car",) and len(frame.boxes) == 1

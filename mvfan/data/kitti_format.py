@@ -189,21 +189,36 @@ class KittiObject:
         return " ".join(fields)
 
 
+DONTCARE = "DontCare"
+
+
+def is_dontcare(obj: "KittiObject") -> bool:
+    """A KITTI DontCare row (the official code's exact, case-sensitive spelling): an image region, not an object."""
+    return obj.type == DONTCARE
+
+
 def parse_label_line(raw: str, path: PathLike, number: int, *, allow_unknown_occlusion: bool = False) -> KittiObject:
     """One label line. ``allow_unknown_occlusion`` also accepts occlusion -1, as KITTI /
-    OpenPCDet detection (result) files write it."""
+    OpenPCDet detection (result) files write it.
+
+    A ``DontCare`` row is read as the official KITTI code reads it: only its image box means
+    anything, so occlusion -1 and placeholder sizes (``-1 -1 -1``), location and angles are
+    valid there (any finite numbers); its score (field 16) is optional in detection files too.
+    """
     tokens = raw.split()
     if len(tokens) not in (15, 16):
         raise DataFormatError(path, f"expected 15 or 16 space-separated fields ({' '.join(LABEL_FIELDS)}), got {len(tokens)}", line=number)
     nums = [parse_float(tok, path, number, LABEL_FIELDS[i]) for i, tok in enumerate(tokens) if i >= 3]
+    dontcare = tokens[0] == DONTCARE
     occluded = parse_float(tokens[2], path, number, "occluded")
-    levels = (-1, 0, 1, 2, 3) if allow_unknown_occlusion else (0, 1, 2, 3)
+    unknown_ok = allow_unknown_occlusion or dontcare
+    levels = (-1, 0, 1, 2, 3) if unknown_ok else (0, 1, 2, 3)
     if occluded != int(occluded) or int(occluded) not in levels:
-        expected = "-1 (unknown), 0, 1, 2 or 3" if allow_unknown_occlusion else "0, 1, 2 (or 3)"
+        expected = "-1 (unknown), 0, 1, 2 or 3" if unknown_ok else "0, 1, 2 (or 3)"
         raise DataFormatError(path, f"expected an occlusion level {expected}, got {tokens[2]!r}", line=number, field="occluded")
     h, w, l = nums[5], nums[6], nums[7]
     for name, value in (("h", h), ("w", w), ("l", l)):
-        if value < MIN_SIZE_M:
+        if value < MIN_SIZE_M and not dontcare:
             raise DataFormatError(path, f"expected a positive size (at least {MIN_SIZE_M:.3g}), got {value:g}", line=number, field=name)
     return KittiObject(
         type=tokens[0], f2=tokens[1], occluded=int(occluded), alpha=nums[0], bbox=tuple(nums[1:5]),

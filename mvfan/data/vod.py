@@ -17,7 +17,8 @@ from mvfan.data.dataset import (
     RadarDataset, Transform, check_split_frames, make_frame, read_split_file, select_columns,
 )
 from mvfan.data.kitti_format import (
-    KittiObject, VodCalibration, camera_to_radar_boxes, objects_to_arrays, parse_kitti_labels, parse_vod_calib,
+    DONTCARE, KittiObject, VodCalibration, camera_to_radar_boxes, is_dontcare, objects_to_arrays, parse_kitti_labels,
+    parse_vod_calib,
 )
 from mvfan.errors import DataFormatError, PathLike
 from mvfan.structures import Frame
@@ -93,8 +94,9 @@ def vod_objects_to_radar(objects: Sequence[KittiObject], calib: VodCalibration) 
 
 def check_vod_classes(objects: Sequence[KittiObject], path: PathLike) -> None:
     for obj in objects:
-        if obj.type not in VOD_CLASSES:
-            raise DataFormatError(path, f"unknown class {obj.type!r}; VoD classes are {', '.join(VOD_CLASSES)}", line=obj.line, field="type")
+        if obj.type not in VOD_CLASSES and not is_dontcare(obj):
+            raise DataFormatError(path, f"unknown class {obj.type!r}; VoD classes are {', '.join(VOD_CLASSES)} "
+                                  f"(and KITTI's {DONTCARE} regions)", line=obj.line, field="type")
 
 
 class VodDataset(RadarDataset):
@@ -165,14 +167,18 @@ class VodDataset(RadarDataset):
     def load_calib(self, frame_id: str) -> VodCalibration:
         return parse_vod_calib(self.paths(frame_id)[1])
 
-    def load_labels(self, frame_id: str) -> List[KittiObject]:
-        """Parsed label lines (camera frame); [] for an unlabelled ``testing/`` frame."""
+    def load_labels(self, frame_id: str, keep_dontcare: bool = False) -> List[KittiObject]:
+        """Parsed label lines (camera frame); [] for an unlabelled ``testing/`` frame.
+
+        KITTI ``DontCare`` rows (image regions, not objects; VoD's own labels hold none) are left
+        out unless ``keep_dontcare``: the evaluation keeps them, training and the other readers do not.
+        """
         path = self.paths(frame_id)[2]
         if not path.is_file() and path.parent.parent.name == "testing":
             return []
         objects = parse_kitti_labels(path)
         check_vod_classes(objects, path)
-        return objects
+        return objects if keep_dontcare else [o for o in objects if not is_dontcare(o)]
 
     def load_frame(self, frame_id: str) -> Frame:
         point_file, _, label_file = self.paths(frame_id)

@@ -12,7 +12,7 @@ from typing import Dict, List, Optional, Sequence
 import numpy as np
 import torch
 
-from mvfan.data.kitti_format import KittiObject
+from mvfan.data.kitti_format import KittiObject, is_dontcare
 from mvfan.ops.iou import box2d_iou, box3d_iou_pairwise
 
 METRICS = ("2d", "bev", "3d")
@@ -58,13 +58,18 @@ class EvalBoxes:
 
         The official kernel turns corners by -ry in the (x, z) plane (the camera's y axis points
         down), which is a +angle turn of :func:`mvfan.ops.iou.bev_corners` by -ry.
+
+        ``DontCare`` rows keep their name and image box (the 2D metric's DontCare regions) and get
+        an empty BEV rectangle and vertical extent instead of their placeholders (sizes -1,
+        location -1000): they overlap nothing in BEV and 3D, as the placeholders do in the official code.
         """
         n = len(objects)
+        care = np.array([not is_dontcare(o) for o in objects], dtype=bool)
         loc = np.array([o.location for o in objects], dtype=np.float64).reshape(n, 3)
-        h = np.array([o.h for o in objects], dtype=np.float64)
-        w = np.array([o.w for o in objects], dtype=np.float64)
-        l = np.array([o.l for o in objects], dtype=np.float64)
-        ry = np.array([o.rotation_y for o in objects], dtype=np.float64)
+        h = np.array([o.h for o in objects], dtype=np.float64) * care
+        w = np.array([o.w for o in objects], dtype=np.float64) * care
+        l = np.array([o.l for o in objects], dtype=np.float64) * care
+        ry = np.array([o.rotation_y for o in objects], dtype=np.float64) * care
         return cls(
             names=tuple(o.type for o in objects),
             bev=np.stack([loc[:, 0], loc[:, 2], l, w, -ry], axis=1).reshape(n, 5),

@@ -31,7 +31,7 @@ import numpy as np
 
 from mvfan.data.astyx import ASTYX_CLASSES, AstyxObject, json_number, parse_astyx_object, read_json
 from mvfan.data.dataset import is_frame_id
-from mvfan.data.kitti_format import KittiObject, VodCalibration, parse_label_line, radar_to_camera_boxes, read_text
+from mvfan.data.kitti_format import DONTCARE, KittiObject, VodCalibration, parse_label_line, radar_to_camera_boxes, read_text
 from mvfan.errors import DataFormatError, MvfanError, PathLike
 from mvfan.sim.files import write_atomic
 from mvfan.structures import Detections
@@ -119,7 +119,8 @@ def read_kitti_dir(directory: PathLike, frame_ids: Optional[Sequence[str]] = Non
 
     Reads every ``*.txt`` (sorted by id) or exactly ``frame_ids`` (in that order). With
     ``require_score`` (detection files) every line needs the 16th field and may write occlusion
-    -1; otherwise 15 or 16 fields and occlusion 0-3 (ground truth). Raises DataFormatError naming
+    -1; otherwise 15 or 16 fields and occlusion 0-3 (ground truth). ``DontCare`` rows are read as
+    the official code reads them (:func:`mvfan.data.kitti_format.parse_label_line`), in both. Raises DataFormatError naming
     file, line and field; a missing folder, one without ``.txt`` files, or listed frames without a
     file are errors too.
     """
@@ -132,7 +133,7 @@ def _read_kitti_file(path: Path, require_score: bool) -> List[KittiObject]:
     for number, raw in enumerate(read_text(path).splitlines(), start=1):
         if not raw.strip():
             continue
-        if require_score and len(raw.split()) == 15:
+        if require_score and len(raw.split()) == 15 and raw.split()[0] != DONTCARE:
             raise DataFormatError(path, "missing the score (field 16): every detection line needs 16 fields "
                                   "(type trunc occ alpha x1 y1 x2 y2 h w l x y z rotation_y score)", line=number, field="score")
         objects.append(parse_label_line(raw, path, number, allow_unknown_occlusion=require_score))
