@@ -95,6 +95,16 @@ def quaternion_to_yaw(q: Sequence[float]) -> float:
     return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
+def quaternion_to_matrix(q: Sequence[float]) -> np.ndarray:
+    """(3, 3) rotation matrix (object -> radar frame) of a quaternion ``[w, x, y, z]``, normalised first."""
+    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(np.asarray(q, dtype=np.float64))
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
 @dataclass(frozen=True)
 class AstyxObject:
     """One ground-truth object, radar frame. ``dims`` = (length, width, height); ``yaw`` from the quaternion."""
