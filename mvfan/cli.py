@@ -135,6 +135,7 @@ def _run_config(args: argparse.Namespace) -> int:
 
 def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     from mvfan.cli_run import add_evaluate_checkpoint_options
+    from mvfan.eval.protocol_names import PROTOCOLS
 
     p = sub.add_parser(
         "evaluate",
@@ -149,9 +150,27 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--split", default="val", help="split whose ground truth is used (default val)")
     p.add_argument("--pred-dir", help="folder of detection files: VoD <id>.txt (KITTI, camera frame), Astyx <id>.json")
     p.add_argument("--json", dest="json_file", metavar="FILE", help="also write the full results as JSON (layout in docs/evaluation.md)")
-    p.add_argument("--openpcdet-compat", action="store_true", help="Astyx: add the RPFA-Net pipeline's 2D height filter")
+    p.add_argument("--protocol", choices=[n for names in PROTOCOLS.values() for n in names],
+                   help="the definition to score with (default: vod for VoD, astyx for Astyx): vod = the VoD devkit as "
+                   "maintained (its main branch, OpenPCDet's evaluator); vod-devkit-1.0.3 = the vod-tudelft 1.0.3 "
+                   "package, with its +0.01 rad / +0.01 px detection offsets; astyx = Car IoU 0.5 on the correct boxes; "
+                   "astyx-rpfa = the RPFA-Net pipeline behind the published Astyx numbers, geometry errors included")
+    p.add_argument("--vod-devkit-1.0.3", dest="vod_devkit_1_0_3", action="store_true",
+                   help="VoD: same as --protocol vod-devkit-1.0.3 (compare with numbers made with that package)")
+    p.add_argument("--openpcdet-compat", action="store_true",
+                   help="Astyx: same as --protocol astyx-rpfa (compare with the published Astyx numbers)")
     add_evaluate_checkpoint_options(p)
     p.set_defaults(run=_run_evaluate)
+
+
+def evaluate_protocol(args: argparse.Namespace) -> Optional[str]:
+    """The protocol the options ask for (None: the dataset's default); --protocol and its shortcuts must agree."""
+    asked = {name for name, flag in (("vod-devkit-1.0.3", args.vod_devkit_1_0_3), ("astyx-rpfa", args.openpcdet_compat)) if flag}
+    if args.protocol:
+        asked.add(args.protocol)
+    if len(asked) > 1:
+        raise MvfanError(f"conflicting protocols: {', '.join(sorted(asked))}; give one")
+    return asked.pop() if asked else None
 
 
 def _run_evaluate(args: argparse.Namespace) -> int:
@@ -169,7 +188,7 @@ def _run_evaluate(args: argparse.Namespace) -> int:
             if not value:
                 raise MvfanError(f"--pred-dir needs {flag}")
         result = evaluate_prediction_dir(args.dataset, args.data_root, args.pred_dir, split=args.split,
-                                         openpcdet_compat=args.openpcdet_compat)
+                                         protocol=evaluate_protocol(args))
     print(format_result(result))
     if args.json_file:
         result.write_json(args.json_file)

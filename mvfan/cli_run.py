@@ -155,15 +155,19 @@ def add_evaluate_checkpoint_options(p: argparse.ArgumentParser) -> None:
 
 def evaluate_checkpoint(args: argparse.Namespace):
     """The ProtocolResult of a checkpoint on a split (what `mvfan evaluate --checkpoint` prints)."""
+    from mvfan.cli import evaluate_protocol
     from mvfan.engine.inference import predict_dataset
+    from mvfan.eval.protocol_names import resolve_protocol
     from mvfan.eval.run import evaluate_detections
 
+    protocol = evaluate_protocol(args)
     model, cfg, dataset, device, precision = _load(args)
     if args.dataset and args.dataset != cfg.data.dataset:
         raise MvfanError(f"--dataset {args.dataset}: the checkpoint's model is a {cfg.data.dataset} model")
+    resolve_protocol(cfg.data.dataset, protocol)  # before the model runs over the split
     dets = predict_dataset(model, dataset, batch_size=args.batch_size, device=device, precision=precision,
                            progress=not args.no_progress)
-    return evaluate_detections(dataset, dets, openpcdet_compat=args.openpcdet_compat)
+    return evaluate_detections(dataset, dets, protocol=protocol)
 
 
 def add_visualize(sub: argparse._SubParsersAction) -> None:

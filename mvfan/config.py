@@ -19,7 +19,8 @@ from typing import Any, Dict, List, Literal, Mapping, Optional, Sequence, Tuple
 import yaml
 
 from mvfan.config_engine import FieldError, apply_override, parse_angle, read_yaml, to_dataclass, to_plain
-from mvfan.errors import ConfigError, PathLike
+from mvfan.errors import ConfigError, MvfanError, PathLike
+from mvfan.eval.protocol_names import resolve_protocol
 from mvfan.structures import GridSpec
 
 __all__ = [
@@ -255,6 +256,8 @@ class TrainConfig:
             this many training micro-batches (0: keep the running statistics).
         best_metric: validation figure that picks the best checkpoint, a path into the
             evaluation JSON (``entire_area.mAP.3d.r11``); empty: the dataset's headline.
+        eval_protocol: the protocol validation scores with (docs/evaluation.md): empty for the
+            dataset's default (``vod``, ``astyx``), or ``vod-devkit-1.0.3`` / ``astyx-rpfa``.
         skip_bad_frames: the start-up check of the splits found frames that cannot be used
             (listed twice, files missing, files unreadable): train and validate on the others
             instead of stopping with the list (frames without points or labels always take part).
@@ -281,6 +284,7 @@ class TrainConfig:
     log_every_steps: int = 10
     precise_bn_batches: int = 16
     best_metric: str = ""
+    eval_protocol: str = ""
     skip_bad_frames: bool = False
     max_nonfinite_steps: int = 20
 
@@ -322,6 +326,11 @@ class Config:
             for key in ("anchor_sizes_m", "anchor_z_m", "matched_iou", "unmatched_iou"):
                 if len(getattr(self.model, key)) != n:
                     raise FieldError(f"model.{key}", f"needs one entry per class of data.classes {list(self.data.classes)}, got {len(getattr(self.model, key))}")
+        if self.train.eval_protocol:
+            try:
+                resolve_protocol(self.data.dataset, self.train.eval_protocol)
+            except MvfanError as exc:
+                raise FieldError("train.eval_protocol", str(exc)) from None
         # Build both grids now so that a range that is not a whole number of cells fails at load.
         for key, grid in (("grid.bev_cell_m", "bev_grid"), ("grid.cylinder_cell", "cylinder_grid")):
             try:

@@ -198,6 +198,8 @@ def test_metric_paths_name_what_is_there():
     assert metric_at(metrics, "entire_area.mAP.3d.r11") == 41.5
     with pytest.raises(MvfanError, match="no key 'Car'.*keys there: mAP"):
         metric_at(metrics, "entire_area.Car.3d.r11")
+    with pytest.raises(MvfanError, match="'protocol' is not a number \\(it is 'vod'\\)"):
+        metric_at({"protocol": "vod", **metrics}, "protocol")
 
 
 def test_train_config_is_validated():
@@ -205,5 +207,9 @@ def test_train_config_is_validated():
         load_config("vod_mvfan", ["train.micro_batch_size=16"])
     with pytest.raises(MvfanError, match="train.precision"):
         load_config("vod_mvfan", ["train.precision=fp64"])
+    with pytest.raises(MvfanError, match="train.eval_protocol: protocol 'astyx-rpfa' does not apply to vod"):
+        load_config("vod_mvfan", ["train.eval_protocol=astyx-rpfa"])
+    assert load_config("astyx_mvfan", ["train.eval_protocol=astyx-rpfa"]).train.eval_protocol == "astyx-rpfa"
+    assert load_config("vod_mvfan").train.eval_protocol == ""  # the dataset's default
     assert load_config("vod_mvfan").train.lr == 0.003 and load_config("astyx_mvfan").train.batch_size == 8
     json.dumps(load_config("demo").train.__dict__)  # plain values only

@@ -40,13 +40,13 @@ def test_detections_equal_to_ground_truth_give_the_devkit_regression_values():
     gt, dt = sample_like_frames()
     res = evaluate_vod(gt, dt).metrics
     entire, corridor = res["entire_area"], res["driving_corridor"]
-    for metric in ("3d", "bev", "aos"):
+    for metric in ("3d", "bev", "2d", "aos"):
         assert [round(entire[c][metric]["r11"], 2) for c in ("Car", "Pedestrian", "Cyclist")] == [9.09, 36.36, 18.18]
         assert [round(corridor[c][metric]["r11"], 2) for c in ("Car", "Pedestrian", "Cyclist")] == [9.09, 18.18, 18.18]
     assert entire["mAP"]["3d"]["r11"] == pytest.approx((9.0909 + 36.3636 + 18.1818) / 3, abs=1e-3)
     assert set(res) == {"entire_area", "driving_corridor"}
     assert set(entire) == {"Car", "Pedestrian", "Cyclist", "mAP"}
-    assert set(entire["Car"]) == {"3d", "bev", "aos"} and set(entire["Car"]["3d"]) == {"r11", "r40"}
+    assert set(entire["Car"]) == {"3d", "bev", "2d", "aos"} and set(entire["Car"]["3d"]) == {"r11", "r40"}
 
 
 def test_height_rules_40_px():
@@ -113,21 +113,11 @@ def test_astyx_levels_are_cumulative_on_occlusion():
     for level in ("easy", "moderate", "hard"):
         assert set(res.metrics[level]["Car"]) == {"3d", "bev"}
     assert res.metrics["hard"]["Car"]["3d"]["r11"] == pytest.approx(100 * 2 / 11)
-    gt_flags, dt_flags = astyx_flags(gt["0"], dt["0"], "Car", "easy", openpcdet_compat=False)
+    gt_flags, dt_flags = astyx_flags(gt["0"], dt["0"], "Car", "easy")
     assert gt_flags.tolist() == [0, 0, 1, 1, 1, 1, -1] and dt_flags.tolist() == [0] * 7
 
 
-def test_astyx_openpcdet_compat_height_filter():
-    gt = EvalBoxes.from_radar(["Car", "Car"], np.array([[10, 0, 0, 4, 2, 1.6, 0], [80, 0, 0, 4, 2, 1.6, 0]], float),
-                              occlusion=[0, 0], bbox=np.array([[0, 0, 10, 60], [0, 0, 10, 30]], float))
-    dt = EvalBoxes.from_radar(["Car"], np.array([[80, 0, 0, 4, 2, 1.6, 0]], float), scores=[0.9],
-                              bbox=np.array([[0, 0, 10, 30]], float))
-    assert astyx_flags(gt, dt, "Car", "easy", True)[0].tolist() == [0, 1]
-    assert astyx_flags(gt, dt, "Car", "moderate", True)[0].tolist() == [0, 0]
-    assert astyx_flags(gt, dt, "Car", "easy", True)[1].tolist() == [1]
-
-
-def test_devkit_offsets_turn_detections_by_0_01_rad_and_shift_image_boxes():
+def test_devkit_1_0_3_offsets_turn_detections_by_0_01_rad_and_shift_image_boxes():
     from mvfan.eval.vod import devkit_shifted
     gt = EvalBoxes.from_kitti([obj("Car", 1.0, 12.0, ry=0.3)])
     # A detection turned by -0.01 rad becomes identical to the ground truth once the devkit adds 0.01.
@@ -139,6 +129,53 @@ def test_devkit_offsets_turn_detections_by_0_01_rad_and_shift_image_boxes():
     assert np.allclose(devkit_shifted(dt).bbox, dt.bbox + 0.01)
     # The height rule still reads the unshifted box.
     assert vod_flags(gt, dt, "Car", "entire_area")[1].tolist() == [0]
-    res_on = evaluate_vod({"f": gt}, {"f": dt}).metrics
-    res_off = evaluate_vod({"f": gt}, {"f": dt}, devkit_offsets=False).metrics
-    assert res_on["entire_area"]["Car"]["3d"]["r11"] == res_off["entire_area"]["Car"]["3d"]["r11"] == pytest.approx(100 / 11)
+    default = evaluate_vod({"f": gt}, {"f": dt})
+    package = evaluate_vod({"f": gt}, {"f": dt}, devkit_1_0_3=True)
+    assert (default.protocol, package.protocol) == ("vod", "vod-devkit-1.0.3")
+    assert default.metrics["entire_area"]["Car"]["3d"]["r11"] == package.metrics["entire_area"]["Car"]["3d"]["r11"] == pytest.approx(100 / 11)
+
+
+def test_the_default_has_no_offsets_and_the_1_0_3_option_has_them():
+    """A pair whose 3D IoU straddles 0.5 only with the package's +0.01 rad: matched there, missed by default."""
+    gt = EvalBoxes.from_kitti([obj("Car", 0.0, 10.0, ry=0.0)])
+    from mvfan.eval.vod import devkit_shifted
+    # Turned by -angle: the package sees -angle + 0.01. Bisect for the angle where the plain IoU falls to 0.5.
+    lo, hi = 0.0, 1.0
+    for _ in range(60):
+        mid = (lo + hi) / 2
+        d = EvalBoxes.from_kitti([obj("Car", 0.0, 10.0, ry=-mid, score=0.9)])
+        lo, hi = (mid, hi) if compute_overlaps([d], [gt])[0]["3d"][0, 0] > 0.5 else (lo, mid)
+    dt = EvalBoxes.from_kitti([obj("Car", 0.0, 10.0, ry=-(hi + 0.002), score=0.9)])
+    assert compute_overlaps([dt], [gt])[0]["3d"][0, 0] < 0.5 < compute_overlaps([devkit_shifted(dt)], [gt])[0]["3d"][0, 0]
+    assert evaluate_vod({"f": gt}, {"f": dt}).metrics["entire_area"]["Car"]["3d"]["r11"] == 0.0
+    assert evaluate_vod({"f": gt}, {"f": dt}, devkit_1_0_3=True).metrics["entire_area"]["Car"]["3d"]["r11"] == pytest.approx(100 / 11)
+
+
+def test_protocol_names_are_checked_per_dataset():
+    from mvfan.eval.protocol_names import resolve_protocol
+    assert resolve_protocol("vod") == "vod" and resolve_protocol("astyx", "") == "astyx"
+    assert resolve_protocol("vod", "vod-devkit-1.0.3") == "vod-devkit-1.0.3"
+    assert resolve_protocol("astyx", "astyx-rpfa") == "astyx-rpfa"
+    with pytest.raises(MvfanError, match=r"'astyx-rpfa' does not apply to vod \(it is a protocol of astyx\); vod protocols: vod, vod-devkit-1.0.3"):
+        resolve_protocol("vod", "astyx-rpfa")
+    with pytest.raises(MvfanError, match="unknown dataset 'kitti'"):
+        resolve_protocol("kitti")
+
+
+def test_dontcare_regions_absorb_2d_false_positives_and_count_nowhere_else():
+    from mvfan.data.kitti_format import parse_label_line
+    dontcare = parse_label_line("DontCare -1 -1 -10 97.8 445.1 154.9 513.2 -1 -1 -1 -1000 -1000 -1000 -10", "l.txt", 2)
+    car = obj("Car", 0.0, 10.0)
+    hit = obj("Car", 0.0, 10.0, score=0.9)
+    # A higher-scoring Car detection far from the car in 3D whose image box lies inside the DontCare region.
+    fp = KittiObject("Car", "-1", -1, 0.0, (100.0, 450.0, 150.0, 510.0), 1.6, 1.8, 4.2, (-6.0, 1.5, 20.0), 0.0, 0.95)
+    dt = {"f": EvalBoxes.from_kitti([fp, hit])}
+    with_dc = evaluate_vod({"f": EvalBoxes.from_kitti([car, dontcare])}, dt)
+    without = evaluate_vod({"f": EvalBoxes.from_kitti([car])}, dt)
+    car_with, car_without = with_dc.metrics["entire_area"]["Car"], without.metrics["entire_area"]["Car"]
+    assert car_with["2d"]["r11"] == pytest.approx(100 / 11)  # the false positive is absorbed: precision 1
+    assert car_without["2d"]["r11"] == pytest.approx(100 / 11 / 2)  # counted: precision 1/2 at the one threshold
+    for metric in ("3d", "bev"):  # DontCare boxes play no part in BEV and 3D
+        assert car_with[metric] == car_without[metric] and car_with[metric]["r11"] == pytest.approx(100 / 11 / 2)
+    # The region is no ground truth of any class: the counts do not change.
+    assert with_dc.num_valid_gt == without.num_valid_gt and with_dc.num_valid_gt["entire_area"]["Car"] == 1

@@ -33,11 +33,12 @@ def test_vod_evaluate_end_to_end(sim_vod, tmp_path, capsys):
     assert code == 0
     assert "Entire annotated area" in out and "Driving corridor" in out and "mAP" in out
     res = json.loads((tmp_path / "r.json").read_text())
+    assert res.pop("protocol") == "vod" and "protocol vod (" in out
     assert set(res) == {"entire_area", "driving_corridor"}
     for region in res.values():
         assert set(region) == {"Car", "Pedestrian", "Cyclist", "mAP"}
         for entry in region.values():
-            assert set(entry) == {"3d", "bev", "aos"}
+            assert set(entry) == {"3d", "bev", "2d", "aos"}
             for metric in entry.values():
                 assert set(metric) == {"r11", "r40"} and all(0.0 <= v <= 100.0 for v in metric.values())
     # Perturbed detections score well but not perfectly; the printed table holds the JSON values.
@@ -102,25 +103,49 @@ def test_astyx_evaluate_on_simulated_data(tmp_path, capsys):
                        "--json", tmp_path / "a.json")
     assert code == 0 and "moderate" in out
     res = json.loads((tmp_path / "a.json").read_text())
+    assert res.pop("protocol") == "astyx"
     assert set(res) == {"easy", "moderate", "hard"}
     assert set(res["hard"]) == {"Car"} and set(res["hard"]["Car"]) == {"3d", "bev"}
     assert res["hard"]["Car"]["bev"]["r11"] >= res["hard"]["Car"]["3d"]["r11"] > 10.0
 
 
-def test_astyx_real_data_openpcdet_compat(astyx_root, tmp_path, capsys):
+# The issue's table: `mvfan perturb --seed 3` detections on dev_val, IoU 0.5, AP|R11 / AP|R40 (level, metric).
+DEFAULT_COLUMN = {("easy", "3d"): (79.34, 80.12), ("moderate", "3d"): (79.63, 78.25), ("hard", "3d"): (79.93, 78.66),
+                  ("moderate", "bev"): (81.73, 87.13)}
+RPFA_COLUMN = {("easy", "3d"): (68.80, 72.14), ("moderate", "3d"): (69.85, 71.40), ("hard", "3d"): (70.37, 74.13),
+               ("moderate", "bev"): (81.43, 86.76)}
+
+
+def test_astyx_real_data_both_protocols_give_the_published_comparison(astyx_root, tmp_path, capsys):
+    """The default protocol gives the issue's mvfan column, astyx-rpfa the independent run of the RPFA-Net pipeline."""
     pred = tmp_path / "pred"
-    write_perturbed_detections("astyx", astyx_root, "dev_val", pred, seed=0, progress=False)
+    write_perturbed_detections("astyx", astyx_root, "dev_val", pred, seed=3, progress=False)
     args = ["evaluate", "--dataset", "astyx", "--data-root", astyx_root, "--split", "dev_val", "--pred-dir", pred]
-    run(capsys, *args, "--json", tmp_path / "plain.json")
-    run(capsys, *args, "--openpcdet-compat", "--json", tmp_path / "compat.json")
-    plain = json.loads((tmp_path / "plain.json").read_text())
-    compat = json.loads((tmp_path / "compat.json").read_text())
-    assert plain["easy"]["Car"]["3d"]["r11"] > 30.0
-    assert plain != compat or plain["easy"]["Car"]["3d"]["r11"] == compat["easy"]["Car"]["3d"]["r11"]
+    assert run(capsys, *args, "--json", tmp_path / "default.json")[0] == 0
+    code, out, _ = run(capsys, *args, "--openpcdet-compat", "--json", tmp_path / "rpfa.json")
+    assert code == 0 and "Car@0.7" in out
+    default = json.loads((tmp_path / "default.json").read_text())
+    rpfa = json.loads((tmp_path / "rpfa.json").read_text())
+    assert default["protocol"] == "astyx" and rpfa["protocol"] == "astyx-rpfa"
+    for (level, metric), (r11, r40) in DEFAULT_COLUMN.items():
+        assert round(default[level]["Car"][metric]["r11"], 2) == r11 and round(default[level]["Car"][metric]["r40"], 2) == r40
+    for (level, metric), (r11, r40) in RPFA_COLUMN.items():
+        assert round(rpfa[level]["Car"][metric]["r11"], 2) == r11 and round(rpfa[level]["Car"][metric]["r40"], 2) == r40
+    assert set(rpfa["hard"]) == {"Car", "Car@0.7"} and set(rpfa["hard"]["Car@0.7"]) == {"3d", "bev", "2d"}
+    assert rpfa["moderate"]["Car@0.7"]["3d"]["r40"] < rpfa["moderate"]["Car"]["3d"]["r40"]
+    # --protocol astyx-rpfa is the same as --openpcdet-compat.
+    assert run(capsys, *args, "--protocol", "astyx-rpfa", "--json", tmp_path / "same.json")[0] == 0
+    assert json.loads((tmp_path / "same.json").read_text()) == rpfa
 
 
-def test_openpcdet_compat_is_astyx_only(sim_vod, tmp_path, capsys):
+def test_protocol_options_must_fit_the_dataset_and_agree(sim_vod, tmp_path, capsys):
     pred = tmp_path / "p"
     write_perturbed_detections("vod", sim_vod, "val", pred, seed=1, progress=False)
-    code, _, err = run(capsys, "evaluate", "--dataset", "vod", "--data-root", sim_vod, "--pred-dir", pred, "--openpcdet-compat")
-    assert code == 2 and "Astyx" in err
+    base = ["evaluate", "--dataset", "vod", "--data-root", sim_vod, "--pred-dir", pred]
+    code, _, err = run(capsys, *base, "--openpcdet-compat")
+    assert code == 2 and "'astyx-rpfa' does not apply to vod" in err
+    code, _, err = run(capsys, *base, "--vod-devkit-1.0.3", "--protocol", "vod")
+    assert code == 2 and "conflicting protocols: vod, vod-devkit-1.0.3" in err
+    code, out, _ = run(capsys, *base, "--vod-devkit-1.0.3", "--json", tmp_path / "pkg.json")
+    assert code == 0 and "protocol vod-devkit-1.0.3" in out
+    assert json.loads((tmp_path / "pkg.json").read_text())["protocol"] == "vod-devkit-1.0.3"

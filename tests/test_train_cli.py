@@ -33,8 +33,9 @@ def _val_ids(root: Path):
 
 def test_train_then_evaluate_predict_and_visualize_through_the_cli(vod_sim, tmp_path, capsys):
     run = tmp_path / "run"
-    args = ["train", "--config", "vod_mvfan", "--data-root", str(vod_sim), "--out", str(run), *set_args(TINY),
-            "--epochs", "2", "--no-progress"]
+    # Validation scores with the protocol of train.eval_protocol (here vod-tudelft 1.0.3's).
+    args = ["train", "--config", "vod_mvfan", "--data-root", str(vod_sim), "--out", str(run),
+            *set_args(TINY + ["train.eval_protocol=vod-devkit-1.0.3"]), "--epochs", "2", "--no-progress"]
     assert main(args) == 0  # 18 // 4 = 4 steps an epoch
     out = capsys.readouterr().out
     assert "Entire annotated area" in out and f"{run}: 8 of 8 steps" in out
@@ -49,6 +50,7 @@ def test_train_then_evaluate_predict_and_visualize_through_the_cli(vod_sim, tmp_
     assert list((run / "tensorboard").glob("events.out.tfevents.*"))
     stored = load_config(run / "config.yaml")
     assert stored.data.root == str(vod_sim.resolve()) and stored.model == load_config("vod_mvfan", TINY).model
+    assert stored.train.eval_protocol == "vod-devkit-1.0.3"
     last = run / "checkpoints" / "last.pt"
     state = load_checkpoint(last)
     assert state["step"] == 8 and state["epoch"] == 2 and state["optimizer"] is not None
@@ -65,8 +67,12 @@ def test_train_then_evaluate_predict_and_visualize_through_the_cli(vod_sim, tmp_
     from_files = tmp_path / "from_files.json"
     assert main(["evaluate", "--dataset", "vod", "--data-root", str(vod_sim), "--pred-dir", str(pred), "--json", str(from_files)]) == 0
     a, b = json.loads(in_memory.read_text()), json.loads(from_files.read_text())
-    assert a == b  # the files hold exactly what in-memory evaluation scores
-    assert a == json.loads((run / "eval" / "step_000008.json").read_text())  # and what training's validation saw
+    assert a == b and a["protocol"] == "vod"  # the files hold exactly what in-memory evaluation scores
+    package = tmp_path / "package.json"
+    assert main(["evaluate", "--checkpoint", str(last), "--vod-devkit-1.0.3", "--json", str(package), "--no-progress"]) == 0
+    c = json.loads(package.read_text())
+    assert c == json.loads((run / "eval" / "step_000008.json").read_text())  # what training's validation saw
+    assert c["protocol"] == "vod-devkit-1.0.3" and val[0]["value"] == c["entire_area"]["mAP"]["3d"]["r11"]
 
     # A threshold no score reaches: every frame still gets its (empty) file.
     empty = tmp_path / "empty"

@@ -339,7 +339,7 @@ class Trainer:
         kill_point("validation")
         if not self.ctx.is_main:
             return None
-        result = evaluate_detections(self.val_ds, dets)
+        result = evaluate_detections(self.val_ds, dets, protocol=self.cfg.train.eval_protocol or None)
         value = metric_at(result.metrics, self.best_metric)
         result.write_json(_eval_path(self.run_dir, self.step))
         improved = self.best is None or value > self.best["value"]
@@ -349,7 +349,7 @@ class Trainer:
             state["metrics"] = result.metrics
             ckpt.save_checkpoint(self.run_dir / "checkpoints" / "best.pt", state)
         self.logger.log({"kind": "val", "step": self.step, "epoch": self.epoch, "split": self.cfg.data.val_split,
-                         "headline": self.best_metric, "value": value, "metrics": result.metrics, "time_s": round(elapsed(), 3)})
+                         "protocol": result.protocol, "headline": self.best_metric, "value": value, "metrics": result.metrics, "time_s": round(elapsed(), 3)})
         tqdm.write(f"mvfan train: step {self.step}: {self.cfg.data.val_split} {self.best_metric} = {value:.2f} "
                    f"(best {self.best['value']:.2f} at step {self.best['step']})")
         return result

@@ -40,9 +40,13 @@ class ProtocolResult:
     num_frames: int
     notes: tuple = field(default_factory=tuple)
 
+    def to_json(self) -> Dict:
+        """The JSON document of ``--json``: ``{"protocol": name, **metrics}`` (docs/evaluation.md)."""
+        return {"protocol": self.protocol, **self.metrics}
+
     def write_json(self, path: PathLike) -> None:
         try:
-            Path(path).write_text(json.dumps(self.metrics, indent=2) + "\n", encoding="utf-8")
+            Path(path).write_text(json.dumps(self.to_json(), indent=2) + "\n", encoding="utf-8")
         except OSError as exc:
             raise MvfanError(f"cannot write {path}: {exc.strerror or exc}") from exc
 
@@ -62,5 +66,6 @@ def metric_at(metrics: Dict, path: str) -> float:
                              f"keys there: {options}")
         node = node[key]
     if not isinstance(node, (int, float)):
-        raise MvfanError(f"metric {path!r} is not a number (it has keys {', '.join(map(str, node))})")
+        what = f"it has keys {', '.join(map(str, node))}" if isinstance(node, dict) else f"it is {node!r:.60}"
+        raise MvfanError(f"metric {path!r} is not a number ({what})")
     return float(node)

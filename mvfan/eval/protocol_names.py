@@ -1,0 +1,34 @@
+"""The evaluation protocols of each dataset, by name (docs/evaluation.md).
+
+Kept free of numpy and torch: the command line builds its options and the config checks its
+``train.eval_protocol`` from here without loading the evaluators.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+from mvfan.errors import MvfanError
+
+__all__ = ["PROTOCOLS", "resolve_protocol"]
+
+# The protocols of each dataset, the default first (docs/evaluation.md):
+# * vod: the VoD devkit's evaluation as maintained (its main branch; equal to OpenPCDet's KITTI evaluator);
+# * vod-devkit-1.0.3: as the vod-tudelft 1.0.3 package ships it, with +0.01 rad / +0.01 px on every detection;
+# * astyx: Car at IoU 0.5 on the correct radar-frame boxes;
+# * astyx-rpfa: the RPFA-Net pipeline behind the published Astyx numbers, its geometry errors included.
+PROTOCOLS = {"vod": ("vod", "vod-devkit-1.0.3"), "astyx": ("astyx", "astyx-rpfa")}
+
+
+def resolve_protocol(dataset: str, protocol: Optional[str] = None) -> str:
+    """The protocol name to use on ``dataset``: ``protocol`` checked against the dataset's, or its default."""
+    if dataset not in PROTOCOLS:
+        raise MvfanError(f"unknown dataset {dataset!r}; expected {' or '.join(PROTOCOLS)}")
+    names = PROTOCOLS[dataset]
+    if protocol is None or protocol == "":
+        return names[0]
+    if protocol not in names:
+        other = [d for d, ns in PROTOCOLS.items() if protocol in ns]
+        hint = f" (it is a protocol of {other[0]})" if other else ""
+        raise MvfanError(f"protocol {protocol!r} does not apply to {dataset}{hint}; {dataset} protocols: {', '.join(names)}")
+    return protocol
