@@ -5,13 +5,17 @@ Two subcommands:
 ``train`` trains ``--config`` once per seed with `mvfan train` (one run folder per seed, resumable:
 running the same command again continues an interrupted run and skips a finished one), then runs
 the final checkpoint over ``--eval-split`` with `mvfan predict` and scores the detection files with
-`mvfan evaluate` twice: the official Astyx protocol and ``--openpcdet-compat`` (the RPFA-Net
-pipeline's 2D height filter, docs/evaluation.md). It writes, under ``--out``:
+`mvfan evaluate` under both Astyx protocols (docs/evaluation.md): the default one (correct
+geometry) and ``--protocol astyx-rpfa``, the RPFA-Net pipeline the paper's Table 2 was made with,
+at both of its overlap sets (Car 3D / BEV 0.5 and 0.7). It writes, under ``--out``:
 
 * ``seed_S/``: the `mvfan train` run (config.yaml, checkpoints/, metrics.jsonl, eval/, tensorboard/),
-  ``predictions/``, ``final_eval.json`` / ``final_eval_compat.json`` and ``result.json`` (the
+  ``predictions/``, ``final_eval.json`` / ``final_eval_rpfa.json`` and ``result.json`` (the
   schedule, the final figures, the learning curve and the wall time);
 * ``summary.md``: the table per seed with mean and spread; ``curve.png``: the learning curves.
+
+A finished run whose result.json predates the RPFA protocol is scored again from its final
+checkpoint (when the checkpoint is still there) by running the same ``train`` command.
 
 ``report`` combines several ``--out`` folders (one per variant) into one markdown table beside the
 paper's Table 2, with mean and min-max over seeds, and one figure of all learning curves.
@@ -46,7 +50,11 @@ from mvfan.eval.protocol import metric_at
 
 LEVELS = ("easy", "moderate", "hard")
 KINDS = ("3d", "bev")
-# The paper's Table 2 (Car AP at IoU 0.5, Astyx, its 75 / 25 split; AP|R11 by the RPFA-Net pipeline).
+RPFA_KINDS = ("3d", "bev", "2d")
+# The RPFA-Net pipeline's two overlap sets for Car (3D / BEV), as the keys of its evaluation JSON.
+RPFA_SETS = (("0.5", "Car"), ("0.7", "Car_strict"))
+PROTOCOL_FILES = {"astyx": "final_eval.json", "astyx-rpfa": "final_eval_rpfa.json"}
+# The paper's Table 2 (Car AP at IoU 0.5, Astyx, its 75 / 25 split; AP|R11 by the RPFA-Net pipeline, astyx-rpfa).
 PAPER = {
     "PointPillars": {"3d": (30.14, 24.06, 21.91), "bev": (45.66, 36.71, 35.30)},
     "MVFAN": {"3d": (45.60, 39.52, 38.53), "bev": (58.68, 50.24, 46.56)},
@@ -86,21 +94,58 @@ def _mvfan(args: Sequence[str], env: Dict[str, str], log: Path) -> float:
     return time.perf_counter() - start
 
 
-def _figures(metrics: dict, recalls: Sequence[str] = ("r11", "r40")) -> Dict[str, Dict[str, Dict[str, float]]]:
-    """``{kind: {level: {r11, r40}}}`` of an Astyx evaluation JSON."""
+def _figures(metrics: dict, recalls: Sequence[str] = ("r11", "r40"), entry: str = "Car",
+             kinds: Sequence[str] = KINDS) -> Dict[str, Dict[str, Dict[str, float]]]:
+    """``{kind: {level: {r11, r40}}}`` of an Astyx evaluation JSON (``entry``: ``Car`` or, astyx-rpfa, ``Car_strict``)."""
     try:
-        return {k: {lv: {r: metric_at(metrics, f"{lv}.Car.{k}.{r}") for r in recalls} for lv in LEVELS} for k in KINDS}
+        return {k: {lv: {r: metric_at(metrics, f"{lv}.{entry}.{k}.{r}") for r in recalls} for lv in LEVELS} for k in kinds}
     except MvfanError as err:
         raise BenchError(f"not an Astyx evaluation result ({err}); is the config an Astyx one?") from None
+
+
+def score_final(args: argparse.Namespace, run: Path, env: Dict[str, str], log: Path):
+    """Predict the eval split with the run's final checkpoint and score it under both Astyx protocols.
+
+    Returns ``(final, final_rpfa, wall_s)``: the default protocol's ``{kind: {level: {r11, r40}}}``
+    and the RPFA-Net pipeline's ``{"iou_0.5" | "iou_0.7": {kind: ...}}`` with kinds 3d, bev and 2d.
+    """
+    # The final checkpoint (not best.pt: picking by the evaluation split would flatter the figures).
+    pred = run / "predictions"
+    ckpt = run / "checkpoints" / "last.pt"
+    wall = _mvfan(["predict", "--checkpoint", str(ckpt), "--data-root", args.data_root, "--split", args.eval_split,
+                   "--out", str(pred), "--overwrite", "--no-progress"], env, log)
+    docs = {}
+    for protocol, name in PROTOCOL_FILES.items():
+        path = run / name
+        wall += _mvfan(["evaluate", "--dataset", "astyx", "--data-root", args.data_root, "--split", args.eval_split,
+                        "--pred-dir", str(pred), "--protocol", protocol, "--json", str(path)], env, log)
+        docs[protocol] = json.loads(path.read_text(encoding="utf-8"))
+    rpfa = {f"iou_{thr}": _figures(docs["astyx-rpfa"], entry=entry, kinds=RPFA_KINDS) for thr, entry in RPFA_SETS}
+    return _figures(docs["astyx"]), rpfa, wall
+
+
+def _write_result(path: Path, result: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
 
 
 def train_seed(args: argparse.Namespace, seed: int, env: Dict[str, str]) -> dict:
     run = Path(args.out) / f"seed_{seed}"
     result_path = run / "result.json"
-    if result_path.is_file():
-        print(f"astyx: {run} is finished ({result_path}); skipped")
-        return json.loads(result_path.read_text(encoding="utf-8"))
     log = Path(args.out) / f"seed_{seed}.log"
+    if result_path.is_file():
+        result = json.loads(result_path.read_text(encoding="utf-8"))
+        if "final_rpfa" in result:
+            print(f"astyx: {run} is finished ({result_path}); skipped")
+        elif (run / "checkpoints" / "last.pt").is_file():
+            print(f"astyx: {run} is finished but not scored with the RPFA-Net protocol; scoring its final checkpoint again")
+            result["final"], result["final_rpfa"], _ = score_final(args, run, env, log)
+            result.pop("final_openpcdet_compat", None)  # the old height-filter-only mode
+            _write_result(result_path, result)
+        else:
+            print(f"astyx: {run} is finished, without RPFA-Net figures and without its checkpoint; left as it is")
+        return result
     if (run / "checkpoints" / "last.pt").is_file():
         cmd = ["train", "--resume", str(run)]
         print(f"astyx: continuing {run}")
@@ -119,18 +164,7 @@ def train_seed(args: argparse.Namespace, seed: int, env: Dict[str, str]) -> dict
     if args.no_progress:
         cmd.append("--no-progress")
     wall_train = _mvfan(cmd, env, log)
-
-    # The final checkpoint (not best.pt: picking by the evaluation split would flatter the figures).
-    pred = run / "predictions"
-    ckpt = run / "checkpoints" / "last.pt"
-    wall_eval = _mvfan(["predict", "--checkpoint", str(ckpt), "--data-root", args.data_root, "--split", args.eval_split,
-                        "--out", str(pred), "--overwrite", "--no-progress"], env, log)
-    scores = {}
-    for name, extra in (("official", []), ("openpcdet_compat", ["--openpcdet-compat"])):
-        path = run / ("final_eval.json" if name == "official" else "final_eval_compat.json")
-        wall_eval += _mvfan(["evaluate", "--dataset", "astyx", "--data-root", args.data_root, "--split", args.eval_split,
-                             "--pred-dir", str(pred), "--json", str(path), *extra], env, log)
-        scores[name] = _figures(json.loads(path.read_text(encoding="utf-8")))
+    final, final_rpfa, wall_eval = score_final(args, run, env, log)
 
     records = read_metrics(run / "metrics.jsonl")
     cfg = load_config(str(run / "config.yaml"))
@@ -147,19 +181,18 @@ def train_seed(args: argparse.Namespace, seed: int, env: Dict[str, str]) -> dict
         "train_time_s": float(val_rec[-1]["time_s"]),  # training + in-run validations, over resumes
         "wall_s_this_call": round(wall_train + wall_eval, 1),
         "threads": env.get("OMP_NUM_THREADS", "default"),
-        "final": scores["official"],
-        "final_openpcdet_compat": scores["openpcdet_compat"],
-        # The in-run validation of the last step equals `final` (same weights, same protocol): a check.
+        "final": final,
+        "final_rpfa": final_rpfa,
+        # The in-run validation of the last step equals `final` (same weights) under the default protocol: a check.
         "final_in_run_moderate_3d_r11": float(val_rec[-1]["value"]),
+        "in_run_protocol": val_rec[-1].get("protocol", "astyx"),
         "curve": [{"step": r["step"], "epoch": r["epoch"], "time_s": r["time_s"],
                    **{f"{lv}_{k}_r11": v["r11"] for k, levels in _figures(r["metrics"], ("r11",)).items() for lv, v in levels.items()}}
                   for r in val_rec],
         "loss": [{"step": r["step"], "total": (r.get("loss") or {}).get("total"),
                   **{f"loss_{k}": v for k, v in (r.get("loss") or {}).items() if k != "total"}} for r in train_rec],
     }
-    tmp = result_path.with_name(result_path.name + ".tmp")
-    tmp.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
-    os.replace(tmp, result_path)
+    _write_result(result_path, result)
     return result
 
 
@@ -203,18 +236,33 @@ def _mean_spread(values: List[float]) -> str:
     return f"{mean:.2f} ({min(values):.2f}-{max(values):.2f})"
 
 
-def _row(name: str, results: List[dict], key: str, metric: str) -> str:
-    cells = [_mean_spread([r[key][k][lv][metric] for r in results]) for k in KINDS for lv in LEVELS]
+# The report's tables: (title, figures of a result (None where it has none), recall, beside the paper's Table 2).
+TABLES = (
+    ("AP|R11, default protocol (correct geometry), Car 3D / BEV at IoU 0.5", lambda r: r["final"], "r11", True),
+    ("AP|R40, default protocol (correct geometry), Car 3D / BEV at IoU 0.5", lambda r: r["final"], "r40", False),
+    ("AP|R11, RPFA-Net pipeline (`--protocol astyx-rpfa`, the paper's), Car 3D / BEV at 0.5",
+     lambda r: r.get("final_rpfa", {}).get("iou_0.5"), "r11", True),
+    ("AP|R40, RPFA-Net pipeline, Car 3D / BEV at 0.5", lambda r: r.get("final_rpfa", {}).get("iou_0.5"), "r40", False),
+    ("AP|R11, RPFA-Net pipeline, Car 3D / BEV at 0.7", lambda r: r.get("final_rpfa", {}).get("iou_0.7"), "r11", False),
+    ("AP|R40, RPFA-Net pipeline, Car 3D / BEV at 0.7", lambda r: r.get("final_rpfa", {}).get("iou_0.7"), "r40", False),
+)
+
+
+def _row(name: str, results: List[dict], figures, metric: str) -> str:
+    """One table row; "-" where a result has no such figures (scored before the RPFA-Net protocol)."""
+    have = [figures(r) for r in results]
+    cells = [_mean_spread([f[k][lv][metric] for f in have]) if all(f is not None for f in have) else "-"
+             for k in KINDS for lv in LEVELS]
     hours = statistics.fmean(r["train_time_s"] for r in results) / 3600
     seeds = ",".join(str(r["seed"]) for r in results)
     return f"| {name} | {seeds} | " + " | ".join(cells) + f" | {hours:.2f} |"
 
 
-def verdict(baseline: List[dict], model: List[dict], key: str = "final") -> str:
+def verdict(baseline: List[dict], model: List[dict], figures=lambda r: r["final"]) -> str:
     """Whether ``model`` beats ``baseline`` on moderate 3D AP|R11 beyond the seed spread: its worst
     seed above the baseline's best (the two ranges do not overlap)."""
-    a = [r[key]["3d"]["moderate"]["r11"] for r in baseline]
-    b = [r[key]["3d"]["moderate"]["r11"] for r in model]
+    a = [figures(r)["3d"]["moderate"]["r11"] for r in baseline]
+    b = [figures(r)["3d"]["moderate"]["r11"] for r in model]
     gap = statistics.fmean(b) - statistics.fmean(a)
     names = f"{variant_name(model[0])} vs {variant_name(baseline[0])}"
     if min(b) > max(a):
@@ -230,20 +278,24 @@ def write_report(outs: Sequence[str], markdown: Optional[Path], plot: Optional[P
             "|---|---|---|---|---|---|---|---|---|")
     lines = []
     first = groups[0][0]
-    lines.append(f"Astyx Car AP (%), IoU 0.5, trained on `{first['train_split']}`, scored on `{first['eval_split']}`; "
-                 "mean over seeds (min-max in brackets); the final checkpoint of each run.\n")
-    for key, metric, title in (("final", "r11", "AP|R11, official protocol"), ("final", "r40", "AP|R40, official protocol"),
-                               ("final_openpcdet_compat", "r11", "AP|R11 with --openpcdet-compat (the paper's pipeline)")):
+    lines.append(f"Astyx Car AP (%), trained on `{first['train_split']}`, scored on `{first['eval_split']}`; "
+                 "mean over seeds (min-max in brackets); the final checkpoint of each run, under both Astyx "
+                 "protocols (docs/evaluation.md).\n")
+    for title, figures, metric, paper_rows in TABLES:
         lines += [f"**{title}**\n", head]
         for group in groups:
-            lines.append(_row(variant_name(group[0]), group, key, metric))
+            lines.append(_row(variant_name(group[0]), group, figures, metric))
             if per_seed and len(group) > 1:
-                lines += [_row(f"{variant_name(r)}, seed {r['seed']}", [r], key, metric) for r in group]
-        if metric == "r11":
+                lines += [_row(f"{variant_name(r)}, seed {r['seed']}", [r], figures, metric) for r in group]
+        if paper_rows:
             for name, paper in PAPER.items():
                 cells = [f"{v:.2f}" for k in KINDS for v in paper[k]]
                 lines.append(f"| {name} (paper, Table 2) | | " + " | ".join(cells) + " | |")
         lines.append("")
+    missing = [f"{variant_name(r)} seed {r['seed']}" for g in groups for r in g if "final_rpfa" not in r]
+    if missing:
+        lines += [f"No RPFA-Net figures (\"-\") for {', '.join(missing)}: scored before that protocol; running `astyx.py "
+                  "train` again on the folder scores the final checkpoint where it is still there.", ""]
     lines.append("Schedules:\n")
     for group in groups:
         s = group[0]["schedule"]
@@ -254,7 +306,10 @@ def write_report(outs: Sequence[str], markdown: Optional[Path], plot: Optional[P
                      + f", peak lr {s['lr']}, {s['precision']}, {' / '.join(sorted({str(r['threads']) for r in group}))} thread(s) per run")
     by_name = {variant_name(g[0]): g for g in groups}
     if "PointPillars" in by_name and "MVFAN" in by_name:
-        lines += ["", "Verdict: " + verdict(by_name["PointPillars"], by_name["MVFAN"])]
+        pp, mv = by_name["PointPillars"], by_name["MVFAN"]
+        lines += ["", "Verdict (default protocol): " + verdict(pp, mv)]
+        if all("final_rpfa" in r for r in pp + mv):
+            lines.append("Verdict (RPFA-Net pipeline, 0.5): " + verdict(pp, mv, lambda r: r["final_rpfa"]["iou_0.5"]))
     text = "\n".join(lines) + "\n"
     if markdown is not None:
         markdown.write_text(text, encoding="utf-8")

@@ -28,13 +28,19 @@ def run_script(*args: str, cwd: Path, timeout: float = 600) -> subprocess.Comple
     return subprocess.run([sys.executable, str(SCRIPT), *args], cwd=cwd, capture_output=True, text=True, timeout=timeout)
 
 
+def rpfa(fig: dict, shift: float) -> dict:
+    """RPFA-Net figures of a fake result: the default's moved by ``shift``, plus 2D."""
+    out = {k: {lv: {r: v + shift for r, v in rec.items()} for lv, rec in levels.items()} for k, levels in fig.items()}
+    return {**out, "2d": out["bev"]}
+
+
 def fake_result(seed: int, switches, mod3d: float, config: str) -> dict:
     levels = {"easy": mod3d + 5, "moderate": mod3d, "hard": mod3d - 2}
     fig = {k: {lv: {"r11": v + (10 if k == "bev" else 0), "r40": v - 1} for lv, v in levels.items()} for k in ("3d", "bev")}
     return {"config": config, "seed": seed, "train_split": "dev_train", "eval_split": "dev_val", "switches": switches,
             "schedule": {"epochs": 2, "max_steps": 0, "batch_size": 4, "micro_batch_size": 0, "lr": 0.003, "precision": "bf16"},
             "steps": 176, "train_time_s": 3600.0, "wall_s_this_call": 3700.0, "threads": "1", "final": fig,
-            "final_openpcdet_compat": fig, "final_in_run_moderate_3d_r11": mod3d,
+            "final_rpfa": {"iou_0.5": rpfa(fig, -10.0), "iou_0.7": rpfa(fig, -30.0)}, "final_in_run_moderate_3d_r11": mod3d,
             "curve": [{"step": 88, "epoch": 1, "time_s": 1800.0, **{f"{lv}_{k}_r11": 1.0 for lv in levels for k in ("3d", "bev")}},
                       {"step": 176, "epoch": 2, "time_s": 3600.0, **{f"{lv}_{k}_r11": mod3d for lv in levels for k in ("3d", "bev")}}],
             "loss": [{"step": 10, "total": 4.0}, {"step": 20, "total": 3.0}, {"step": 30, "total": None}]}
@@ -60,9 +66,29 @@ def test_report_gives_mean_and_range_over_seeds_beside_the_paper(tmp_path):
     assert "| PointPillars, seed 1 | 1 | 19.00 | 14.00 |" in text
     assert "| MVFAN | 0 | 25.50 | 20.50 | 18.50 | 35.50 | 30.50 | 28.50 | 1.00 |" in text
     assert "| MVFAN (paper, Table 2) | | 45.60 | 39.52 | 38.53 | 58.68 | 50.24 | 46.56 | |" in text
-    assert "AP|R40" in text and "openpcdet-compat" in text
+    assert "AP|R40" in text and "RPFA-Net pipeline (`--protocol astyx-rpfa`, the paper's), Car 3D / BEV at 0.5" in text
+    # Under the RPFA-Net pipeline (here the default's figures - 10 at 0.5, - 30 at 0.7), beside the paper's rows too.
+    rpfa_05 = text.split("**AP|R11, RPFA-Net pipeline")[1]
+    assert "| PointPillars | 0,1 | 7.00 (5.00-9.00) | 2.00 (0.00-4.00) |" in rpfa_05
+    assert rpfa_05.index("| MVFAN (paper, Table 2) |") < rpfa_05.index("**AP|R40, RPFA-Net pipeline")
+    assert "| MVFAN | 0 | -4.50 | -9.50 |" in text.split("Car 3D / BEV at 0.7**")[1]
+    assert text.count("(paper, Table 2)") == 4  # beside the default's and the pipeline's R11 at 0.5
+    assert "Verdict (RPFA-Net pipeline, 0.5): MVFAN beats PointPillars" in text
     assert "2 epochs (176 steps), batch 4, peak lr 0.003, bf16, 1 thread(s) per run" in text
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_report_of_results_scored_before_the_rpfa_protocol_shows_dashes(tmp_path):
+    write_variant(tmp_path / "pp", [False, False, False], [10.0], "astyx_pointpillars")
+    path = tmp_path / "pp" / "seed_0" / "result.json"
+    old = json.loads(path.read_text())
+    del old["final_rpfa"]
+    path.write_text(json.dumps(old))
+    proc = run_script("report", str(tmp_path / "pp"), cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "| PointPillars | 0 | 15.00 | 10.00 | 8.00 |" in proc.stdout  # the default protocol's figures
+    assert "| PointPillars | 0 | - | - | - | - | - | - | 1.00 |" in proc.stdout
+    assert "No RPFA-Net figures" in proc.stdout and "PointPillars seed 0" in proc.stdout
 
 
 def test_verdict_needs_ranges_that_do_not_overlap():
@@ -111,12 +137,23 @@ def test_train_scores_the_final_checkpoint_and_resumes_nothing_twice(tmp_path):
     assert result["threads"] == "1" and result["steps"] > 0 and result["curve"][-1]["step"] == result["steps"]
     # The checkpoint scored afresh gives what the run's own last validation gave.
     assert result["final"]["3d"]["moderate"]["r11"] == pytest.approx(result["final_in_run_moderate_3d_r11"], abs=1e-9)
-    assert (out / "seed_0" / "final_eval_compat.json").is_file()
+    # Both protocols: the default and the RPFA-Net pipeline at both overlap sets, as `mvfan evaluate` wrote them.
+    rpfa_doc = json.loads((out / "seed_0" / "final_eval_rpfa.json").read_text())
+    assert json.loads((out / "seed_0" / "final_eval.json").read_text())["protocol"] == "astyx" and rpfa_doc["protocol"] == "astyx-rpfa"
+    assert result["final_rpfa"]["iou_0.5"]["3d"]["hard"]["r40"] == rpfa_doc["hard"]["Car"]["3d"]["r40"]
+    assert result["final_rpfa"]["iou_0.7"]["2d"]["easy"]["r11"] == rpfa_doc["easy"]["Car_strict"]["2d"]["r11"]
+    assert result["in_run_protocol"] == "astyx"
     assert len(list((out / "seed_0" / "predictions").glob("*.json"))) > 0
     assert (out / "summary.md").is_file() and (out / "curve.png").is_file()
     assert "| MVFAN | 0 |" in (out / "summary.md").read_text()
     again = run_script(*args, cwd=tmp_path)
     assert again.returncode == 0 and "is finished" in again.stdout
+    # A result from before the RPFA-Net protocol is scored again from its checkpoint, to the same figures.
+    old = {k: v for k, v in result.items() if k != "final_rpfa"}
+    (out / "seed_0" / "result.json").write_text(json.dumps({**old, "final_openpcdet_compat": result["final"]}))
+    rescored = run_script(*args, cwd=tmp_path)
+    assert rescored.returncode == 0 and "scoring its final checkpoint again" in rescored.stdout
+    assert json.loads((out / "seed_0" / "result.json").read_text()) == result
 
 
 def test_diagnose_reports_the_positional_map_recall_and_feature_use(tmp_path):

@@ -224,8 +224,8 @@ def test_random_case_scored_by_both_protocols(seed):
                     assert result.metrics[level]["Car"][metric][recall] == pytest.approx(
                         reference[level]["Car"][metric][recall], abs=1e-9), (geometry, level, metric, recall)
     pipeline = rpfa(PIPELINE)
-    assert pipeline.protocol == "astyx-rpfa" and set(pipeline.metrics["moderate"]) == {"Car", "Car@0.7"}
-    assert pipeline.metrics["moderate"]["Car@0.7"]["3d"]["r40"] < pipeline.metrics["moderate"]["Car"]["3d"]["r40"]
+    assert pipeline.protocol == "astyx-rpfa" and set(pipeline.metrics["moderate"]) == {"Car", "Car_strict"}
+    assert pipeline.metrics["moderate"]["Car_strict"]["3d"]["r40"] < pipeline.metrics["moderate"]["Car"]["3d"]["r40"]
     # The errors change the figures (a test that the editing above is not a no-op).
     assert pipeline.metrics["moderate"]["Car"]["3d"] != default_protocol(gt_objs, dt_objs)["moderate"]["Car"]["3d"]
     assert pipeline.num_valid_gt["moderate"]["Car"] == sum(1 for objs in gt_objs.values() for o in objs

@@ -123,7 +123,7 @@ def test_astyx_real_data_both_protocols_give_the_published_comparison(astyx_root
     args = ["evaluate", "--dataset", "astyx", "--data-root", astyx_root, "--split", "dev_val", "--pred-dir", pred]
     assert run(capsys, *args, "--json", tmp_path / "default.json")[0] == 0
     code, out, _ = run(capsys, *args, "--openpcdet-compat", "--json", tmp_path / "rpfa.json")
-    assert code == 0 and "Car@0.7" in out
+    assert code == 0 and "Car_strict" in out
     default = json.loads((tmp_path / "default.json").read_text())
     rpfa = json.loads((tmp_path / "rpfa.json").read_text())
     assert default["protocol"] == "astyx" and rpfa["protocol"] == "astyx-rpfa"
@@ -131,8 +131,8 @@ def test_astyx_real_data_both_protocols_give_the_published_comparison(astyx_root
         assert round(default[level]["Car"][metric]["r11"], 2) == r11 and round(default[level]["Car"][metric]["r40"], 2) == r40
     for (level, metric), (r11, r40) in RPFA_COLUMN.items():
         assert round(rpfa[level]["Car"][metric]["r11"], 2) == r11 and round(rpfa[level]["Car"][metric]["r40"], 2) == r40
-    assert set(rpfa["hard"]) == {"Car", "Car@0.7"} and set(rpfa["hard"]["Car@0.7"]) == {"3d", "bev", "2d"}
-    assert rpfa["moderate"]["Car@0.7"]["3d"]["r40"] < rpfa["moderate"]["Car"]["3d"]["r40"]
+    assert set(rpfa["hard"]) == {"Car", "Car_strict"} and set(rpfa["hard"]["Car_strict"]) == {"3d", "bev", "2d"}
+    assert rpfa["moderate"]["Car_strict"]["3d"]["r40"] < rpfa["moderate"]["Car"]["3d"]["r40"]
     # --protocol astyx-rpfa is the same as --openpcdet-compat.
     assert run(capsys, *args, "--protocol", "astyx-rpfa", "--json", tmp_path / "same.json")[0] == 0
     assert json.loads((tmp_path / "same.json").read_text()) == rpfa

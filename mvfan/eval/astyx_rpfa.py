@@ -39,7 +39,7 @@ PROTOCOL_NAME = "astyx-rpfa"
 # clean_data's MIN_HEIGHT per level (px): ground truth at or below it, detections below it are ignored.
 MIN_HEIGHT_PX = {"easy": 40.0, "moderate": 25.0, "hard": 25.0}
 # get_official_eval_result's two overlap sets for Car, as (key suffix, {metric: overlap}).
-OVERLAP_SETS = (("", {"2d": 0.7, "bev": 0.5, "3d": 0.5}), ("@0.7", {"2d": 0.7, "bev": 0.7, "3d": 0.7}))
+OVERLAP_SETS = (("", {"2d": 0.7, "bev": 0.5, "3d": 0.5}), ("_strict", {"2d": 0.7, "bev": 0.7, "3d": 0.7}))
 METRICS = ("3d", "bev", "2d")
 # Corner signs of a box in its own axes (length x, width y, height z).
 _CORNER_SIGNS = np.array([[sx, sy, sz] for sx in (1, -1) for sy in (1, -1) for sz in (1, -1)], dtype=np.float64)
@@ -154,7 +154,7 @@ def evaluate_astyx_rpfa(gt: Mapping[str, EvalBoxes], dt: Mapping[str, EvalBoxes]
     """Score detections against ground truth, both from :func:`rpfa_eval_boxes`, as the pipeline does.
 
     ``metrics[level][cls]`` holds 3D, BEV and 2D AP at 0.5 / 0.5 / 0.7 (comparable with the default
-    protocol's IoU 0.5), ``metrics[level][cls + "@0.7"]`` the same at 0.7 / 0.7 / 0.7.
+    protocol's IoU 0.5), ``metrics[level][cls + "_strict"]`` the same at 0.7 / 0.7 / 0.7.
     """
     missing = [f for f in dt if f not in gt]
     if missing:

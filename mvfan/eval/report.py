@@ -39,14 +39,14 @@ def format_vod(result: ProtocolResult) -> str:
 
 
 def format_astyx(result: ProtocolResult) -> str:
-    """One row per level and class entry; ``astyx-rpfa`` adds the 2D column and the ``Car@0.7`` rows."""
+    """One row per level and class entry; ``astyx-rpfa`` adds the 2D column and the ``Car_strict`` rows."""
     first = next(iter(result.metrics.values()))
     keys = list(first)
     metrics = list(first[keys[0]])
     width = max(len(k) for k in keys) + 2
     lines: List[str] = [_title(result, "Astyx")]
-    if len(keys) > len(set(k.split("@")[0] for k in keys)):
-        lines.append("overlaps 3D / BEV / 2D: Car 0.5 / 0.5 / 0.7, Car@0.7 0.7 / 0.7 / 0.7")
+    if result.protocol == "astyx-rpfa":
+        lines.append("overlaps 3D / BEV / 2D: Car 0.5 / 0.5 / 0.7, Car_strict 0.7 / 0.7 / 0.7 (OpenPCDet's two sets)")
     lines.append(f"{'level':<10}{'class':<{width}}{'GT':>6}  " + "  ".join(f"{METRIC_TITLES[m]:^15}" for m in metrics))
     for level, per_class in result.metrics.items():
         for key in keys:
