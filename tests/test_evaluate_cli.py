@@ -149,3 +149,27 @@ def test_protocol_options_must_fit_the_dataset_and_agree(sim_vod, tmp_path, caps
     code, out, _ = run(capsys, *base, "--vod-devkit-1.0.3", "--json", tmp_path / "pkg.json")
     assert code == 0 and "protocol vod-devkit-1.0.3" in out
     assert json.loads((tmp_path / "pkg.json").read_text())["protocol"] == "vod-devkit-1.0.3"
+
+
+def test_a_label_folder_with_dontcare_rows_evaluates(sim_vod, tmp_path, capsys):
+    """KITTI DontCare rows (the issue's row, and one over the whole image) in every label file: the folder
+    evaluates; 3D and BEV do not change; in 2D the whole-image region absorbs every false positive.
+    tests/test_vod_devkit.py compares the 2D figures with the official devkit's."""
+    root = tmp_path / "with_dontcare"
+    shutil.copytree(sim_vod, root)
+    for label in (root / "training" / "label_2").glob("*.txt"):
+        label.write_text(label.read_text() + "DontCare -1 -1 -10 97.8 445.1 154.9 513.2 -1 -1 -1 -1000 -1000 -1000 -10\n"
+                         "DontCare -1 -1 -10 0.00 0.00 1935.00 1215.00 -1 -1 -1 -1000 -1000 -1000 -10\n")
+    pred = tmp_path / "p"
+    write_perturbed_detections("vod", sim_vod, "val", pred, seed=1, progress=False, false_positives_per_frame=3.0)
+    results = {}
+    for name, data in (("plain", sim_vod), ("dontcare", root)):
+        code, _, err = run(capsys, "evaluate", "--dataset", "vod", "--data-root", data, "--pred-dir", pred, "--json", tmp_path / f"{name}.json")
+        assert code == 0, err
+        results[name] = json.loads((tmp_path / f"{name}.json").read_text())
+    plain, dontcare = results["plain"], results["dontcare"]
+    for region in ("entire_area", "driving_corridor"):
+        for cls in ("Car", "Pedestrian", "Cyclist"):
+            assert dontcare[region][cls]["3d"] == plain[region][cls]["3d"] and dontcare[region][cls]["bev"] == plain[region][cls]["bev"]
+            assert dontcare[region][cls]["2d"]["r40"] >= plain[region][cls]["2d"]["r40"]
+    assert dontcare["entire_area"]["Car"]["2d"]["r40"] > plain["entire_area"]["Car"]["2d"]["r40"]
