@@ -2,7 +2,7 @@
 
 Simulates a VoD-format ground truth, writes one detection file per frame with exactly
 ``--detections`` boxes (jittered ground truth of the three classes plus random false positives),
-then times `evaluate_prediction_dir` (reading files + both regions, 3D / BEV / AOS, R11 and R40),
+then times `evaluate_prediction_dir` (reading files + both regions, 3D / BEV / 2D / AOS, R11 and R40),
 split into reading and scoring. Target (evaluation issue): under 10 s for 1296 x 30.
 
     python benchmarks/bench_eval.py [--frames 1296] [--detections 30] [--repeats 3]
@@ -81,7 +81,7 @@ def main() -> int:
     print(f"  end to end (read files + score): median {statistics.median(totals):.2f} s over {args.repeats} runs "
           f"(min {min(totals):.2f}, max {max(totals):.2f})")
     print(f"  reading ground truth and detection files: median {statistics.median(reads):.2f} s")
-    print(f"  scoring (overlaps, both regions, 3 classes, 3D / BEV / AOS): median {statistics.median(scores):.2f} s")
+    print(f"  scoring (overlaps, both regions, 3 classes, 3D / BEV / 2D / AOS): median {statistics.median(scores):.2f} s")
     print(f"  entire-area 3D mAP|R11 of this synthetic set: {result.metrics['entire_area']['mAP']['3d']['r11']:.2f}")
     print(f"  target: under 10 s end to end -> {'met' if statistics.median(totals) < 10 else 'MISSED'}")
     return 0
