@@ -89,9 +89,10 @@ def camera_rotation_y(rot_camera: np.ndarray) -> np.ndarray:
     It is the middle angle of the rotation's intrinsic Z-Y-X Euler decomposition (scipy's
     ``as_euler("ZYX")[1]``, the y angle of an extrinsic x-y-z one): ``asin(-R[2, 0])``, in
     [-pi/2, pi/2]. KITTI's rotation_y turns the box's l axis to (cos ry, 0, -sin ry), so a length
-    axis pointing to the camera's left (negative x) comes out mirrored about the camera's z axis;
-    the correct heading would be ``atan2(-R[2, 0], R[0, 0])``. Written as an atan2 for precision
-    near +-pi/2 (boxes along the optical axis).
+    axis pointing to the camera's left (negative x) comes out mirrored about the camera's z axis,
+    and the vertical part R[1, 0] of a tilted length axis turns the box in the x-z plane; the
+    correct heading would be ``atan2(-R[2, 0], R[0, 0])``. Written as an atan2 for precision near
+    +-pi/2 (boxes along the optical axis).
     """
     return np.arctan2(-rot_camera[:, 2, 0], np.hypot(rot_camera[:, 0, 0], rot_camera[:, 1, 0]))
 
