@@ -36,6 +36,9 @@ train:
   # Validation figure that picks checkpoints/best.pt; empty: the dataset's headline
   # (VoD entire_area.mAP.3d.r11, Astyx moderate.Car.3d.r11).
   best_metric: ""
+  # Protocol validation scores with (docs/evaluation.md); empty: the dataset's default (vod, astyx),
+  # or vod-devkit-1.0.3 (the vod-tudelft 1.0.3 package's offsets) / astyx-rpfa (the RPFA-Net pipeline).
+  eval_protocol: ""
   # Frames the start-up check finds unusable (listed twice, files missing or unreadable): false stops
   # with the list, true trains and validates on the other frames (mvfan train --skip-bad-frames).
   # Frames without points or labels are legitimate radar data and always take part.

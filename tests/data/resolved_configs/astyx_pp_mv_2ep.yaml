@@ -70,5 +70,6 @@ train:
   log_every_steps: 10
   precise_bn_batches: 4
   best_metric: ''
+  eval_protocol: ''
   skip_bad_frames: false
   max_nonfinite_steps: 20
