@@ -19,13 +19,15 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from mvfan.ops.conv import Conv2d, ConvTranspose2d
+
 BN_EPS = 1e-3
 BN_MOMENTUM = 0.01
 
 
 def _conv_bn_relu(in_channels: int, out_channels: int, stride: int) -> List[nn.Module]:
     return [
-        nn.Conv2d(in_channels, out_channels, kernel_size=3, stride=stride, padding=1, bias=False),
+        Conv2d(in_channels, out_channels, kernel_size=3, stride=stride, padding=1, bias=False),
         nn.BatchNorm2d(out_channels, eps=BN_EPS, momentum=BN_MOMENTUM),
         nn.ReLU(inplace=True),
     ]
@@ -108,7 +110,7 @@ class BevBackbone(nn.Module):
             self.blocks.append(nn.Sequential(*layers))
             self.deblocks.append(
                 nn.Sequential(
-                    nn.ConvTranspose2d(width, up_width, kernel_size=int(up), stride=int(up), bias=False),
+                    ConvTranspose2d(width, up_width, kernel_size=int(up), stride=int(up), bias=False),
                     nn.BatchNorm2d(up_width, eps=BN_EPS, momentum=BN_MOMENTUM),
                     nn.ReLU(inplace=True),
                 )
