@@ -14,6 +14,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 # Focal-loss prior (RetinaNet): every anchor starts at p(object) = 0.01, so the ~10^5
@@ -102,6 +104,8 @@ class AnchorHead(nn.Module):
         Returns:
             :class:`HeadOutput` with A_total = H * W * K, in the input's dtype.
         """
+        if feature.dim() == 4 and feature.is_contiguous(memory_format=torch.channels_last):
+            return self._fused(feature)
         cls = self.conv_cls(feature)  # (B, C, H, W) -> (B, K * num_classes, H, W)
         box = self.conv_box(feature)  # (B, C, H, W) -> (B, K * 7, H, W)
         direction = self.conv_dir(feature)  # (B, C, H, W) -> (B, K * num_dir_bins, H, W)
@@ -109,4 +113,24 @@ class AnchorHead(nn.Module):
             cls_logits=_flatten(cls, self.num_classes),  # (B, H * W * K, num_classes)
             box_deltas=_flatten(box, self.box_code_size),  # (B, H * W * K, 7)
             dir_logits=_flatten(direction, self.num_dir_bins),  # (B, H * W * K, num_dir_bins)
+        )
+
+    def _fused(self, feature: Tensor) -> HeadOutput:
+        """The three 1x1 convs as one matrix product over the pixels of a channels_last map.
+
+        The same outputs as the convs (to float rounding), with one pass over the (wide) input
+        instead of three and without oneDNN's backward of 1x1 convs with few outputs, which was
+        the slowest part of a PointPillars training step (benchmarks/RESULTS.md).
+        """
+        convs = (self.conv_cls, self.conv_box, self.conv_dir)
+        weight = torch.cat([c.weight.flatten(1) for c in convs])  # (K * (classes + 7 + bins), C)
+        bias = torch.cat([c.bias for c in convs])
+        b = feature.shape[0]
+        out = F.linear(feature.permute(0, 2, 3, 1), weight, bias)  # (B, H, W, C) -> (B, H, W, K * (classes + 7 + bins))
+        k = self.num_anchors_per_location
+        cls, box, direction = out.split([k * self.num_classes, k * self.box_code_size, k * self.num_dir_bins], dim=-1)
+        return HeadOutput(
+            cls_logits=cls.reshape(b, -1, self.num_classes),  # (B, H * W * K, num_classes)
+            box_deltas=box.reshape(b, -1, self.box_code_size),  # (B, H * W * K, 7)
+            dir_logits=direction.reshape(b, -1, self.num_dir_bins),  # (B, H * W * K, num_dir_bins)
         )
