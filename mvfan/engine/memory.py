@@ -6,7 +6,12 @@ and gives them back with ``munmap`` on free, so every frame pays the page faults
 memory again. On the 2-core development CPU that was about a quarter of PointPillars' bf16
 inference time (benchmarks/RESULTS.md). Raising the mmap threshold to 32 MB (glibc's largest) and
 the trim threshold to 1 GB keeps those blocks in the heap for reuse, as jemalloc or tcmalloc would.
-The process's peak memory is unchanged; after the peak it keeps up to 1 GB of freed memory.
+Blocks above 32 MB would still be mmapped, and while training nearly every activation is (a
+64-channel map of two Astyx frames is 40 MB): a fresh 40 MB block costs about 10 ms of page faults,
+more than the operation that fills it (ReLU: 2 ms). So mmap is turned off for the main heap as well
+(``M_MMAP_MAX`` 0; glibc still maps memory where the heap cannot grow, and for other threads'
+arenas). After its peak the process keeps what it freed below the top of the heap; the peak itself
+grows by a few percent (benchmarks/RESULTS.md).
 
 ``mvfan`` applies it to the commands that run models (train, predict, evaluate, visualize, demo,
 bench); library users can call :func:`retain_freed_memory` themselves. Set ``MVFAN_MALLOC=default``
@@ -25,6 +30,7 @@ __all__ = ["retain_freed_memory"]
 
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
+_M_MMAP_MAX = -4
 _MMAP_THRESHOLD = 32 * 1024 * 1024  # glibc's maximum on 64-bit systems
 _TRIM_THRESHOLD = 1 << 30
 _applied = False
@@ -45,5 +51,6 @@ def retain_freed_memory() -> bool:
     except (OSError, AttributeError):
         return False
     mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
-    _applied = mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD) == 1 and mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD) == 1
+    _applied = (mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD) == 1 and mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD) == 1
+                and mallopt(_M_MMAP_MAX, 0) == 1)
     return _applied
