@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from mvfan.errors import MvfanError
@@ -19,7 +20,9 @@ def _runtime_options(p: argparse.ArgumentParser) -> None:
     """How a checkpoint is run (none of these change which model is run)."""
     p.add_argument("--batch-size", type=int, default=8, help="frames per forward pass (default 8)")
     p.add_argument("--device", help="cpu, cuda, cuda:N or mps (default: CUDA when available, else CPU)")
-    p.add_argument("--precision", choices=("fp32", "bf16", "fp16"), help="default: the checkpoint's train.precision")
+    p.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="auto",
+                   help="auto (default): bf16 where this machine computes it natively (AMX or AVX512-BF16 CPUs, "
+                   "bf16 GPUs), else fp32")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -94,14 +97,15 @@ def _load(args: argparse.Namespace):
     from mvfan.data.build import build_dataset
     from mvfan.engine.checkpoint import load_model
     from mvfan.engine.distributed import select_device
-    from mvfan.engine.precision import check_precision
+    from mvfan.engine.precision import check_precision, resolve_precision
 
     if args.batch_size < 1:
         raise MvfanError(f"--batch-size: must be >= 1, got {args.batch_size}")
     device = select_device(args.device)
     model, cfg, _ = load_model(args.checkpoint, device)
-    precision = args.precision or cfg.train.precision
+    precision, why = resolve_precision(args.precision, device, what="--precision")
     check_precision(precision, device)
+    print(f"mvfan {args.command}: precision {precision} ({why})", file=sys.stderr)
     dataset = build_dataset(cfg, args.split, train=False, root=args.data_root or cfg.data.root)
     return model, cfg, dataset, device, precision
 

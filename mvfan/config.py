@@ -241,8 +241,12 @@ class TrainConfig:
         pct_start, div_factor, final_div_factor: the one-cycle shape: warm-up share, initial
             ``lr / div_factor``, final ``lr / div_factor / final_div_factor``.
         momentum_range: ``(base, max)`` of AdamW's beta1, cycled against the learning rate.
-        precision: ``fp32``; ``bf16`` (autocast, on CPU and CUDA); ``fp16`` (CUDA AMP with a
-            gradient scaler).
+        precision: ``auto`` (bf16 where the device computes it natively: a CPU with AMX or
+            AVX512-BF16, a GPU with bf16; fp32 elsewhere), ``fp32``, ``bf16`` (autocast, on CPU and
+            CUDA) or ``fp16`` (CUDA AMP with a gradient scaler).
+        kernels: layout and convolution kernels of the 2D networks (mvfan.engine.kernels):
+            ``auto`` (measured once per machine and cached), ``native`` (channels_last, torch's
+            kernels), ``gemm`` (channels_last, GEMM weight gradients), ``contiguous``.
         num_workers: DataLoader worker processes per training process.
         seed: seeds the weights, the frame order and the augmentations.
         eval_every_epochs: validate every this many epochs (0: only at the end); the run
@@ -274,7 +278,8 @@ class TrainConfig:
     div_factor: float = 10.0
     final_div_factor: float = 1e4
     momentum_range: Tuple[float, float] = (0.85, 0.95)
-    precision: Literal["fp32", "bf16", "fp16"] = "fp32"
+    precision: Literal["auto", "fp32", "bf16", "fp16"] = "auto"
+    kernels: Literal["auto", "native", "gemm", "contiguous"] = "auto"
     num_workers: int = 2
     seed: int = 0
     eval_every_epochs: int = 5

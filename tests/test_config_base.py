@@ -180,7 +180,7 @@ def test_config_differences_lists_the_fields_that_differ():
     assert [key for key, _, _ in to_vod] == [f"model.{k}" for k in config_to_dict(load_config("vod_mvfan"))["model"]]
     assert all(b is None for _, _, b in to_vod)
     keys = [key for key, _, _ in config_differences(load_config("vod_mvfan"), load_config("demo"))]
-    assert "train.precision" in keys and "grid.bev_cell_m" not in keys and not any(k.startswith("augment") for k in keys)
+    assert "train.max_steps" in keys and "grid.bev_cell_m" not in keys and not any(k.startswith("augment") for k in keys)
 
 
 def test_config_diff_on_the_command_line(capsys, tmp_path):

@@ -1,4 +1,4 @@
-# MVFAN at reduced size (25.6 m x 25.6 m, narrow layers) for `mvfan demo`: minutes of bf16 training on a CPU.
+# MVFAN at reduced size (25.6 m x 25.6 m, narrow layers) for `mvfan demo`: minutes of training on a CPU.
 # vod_mvfan's bases with a quarter of the area, every width halved or quartered and a demo-sized run;
 # `mvfan config demo` prints it whole, `mvfan config vod_mvfan --diff demo` what it changes.
 base: [vod, parts/vod_anchors.yaml, parts/model.yaml, parts/recipe.yaml]
@@ -29,10 +29,9 @@ model:
   backbone_upsample_filters: [64, 64, 64]
 
 train:
-  # Demo: a run of 600 steps of batch 4 (the schedule spans them), bf16 autocast, validation only at
-  # the end, frames loaded in the main process.
+  # Demo: a run of 600 steps of batch 4 (the schedule spans them), validation only at the end,
+  # frames loaded in the main process.
   max_steps: 600
   batch_size: 4
-  precision: bf16
   num_workers: 0
   eval_every_epochs: 0

@@ -14,14 +14,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import platform
 import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import List, Optional
-
-import torch
 
 from mvfan.config import load_config
 from mvfan.errors import MvfanError
@@ -61,6 +58,8 @@ def run_demo(opts: DemoOptions) -> Path:
     from mvfan.engine.checkpoint import load_model
     from mvfan.engine.distributed import select_device
     from mvfan.engine.inference import predict_dataset, write_detection_files
+    from mvfan.engine.machine import describe
+    from mvfan.engine.precision import resolve_precision
     from mvfan.engine.trainer import RunOptions, train
     from mvfan.eval.report import format_result
     from mvfan.eval.run import evaluate_detections
@@ -79,18 +78,19 @@ def run_demo(opts: DemoOptions) -> Path:
 
     overrides = [f"train.seed={opts.seed}"] + ([f"train.max_steps={opts.max_steps}"] if opts.max_steps else [])
     cfg = load_config(DEMO_CONFIG, overrides)
+    device = select_device(opts.device)
+    precision, why = resolve_precision(cfg.train.precision, device, what="train.precision")
     t1 = time.perf_counter()
-    print(f"mvfan demo: training the `{DEMO_CONFIG}` config (MVFAN at reduced size, {cfg.train.precision}) for "
+    print(f"mvfan demo: training the `{DEMO_CONFIG}` config (MVFAN at reduced size, {precision}: {why}) for "
           f"{cfg.train.max_steps} steps of {cfg.train.batch_size} frames")
     summary = train(cfg, out / "run", RunOptions(data_root=str(out / "data"), device=opts.device, progress=opts.progress),
                     overwrite=True)
     timings["train"] = time.perf_counter() - t1
 
     t2 = time.perf_counter()
-    device = select_device(opts.device)
     model, cfg, _ = load_model(out / "run" / "checkpoints" / "last.pt", device)
     val = build_dataset(cfg, cfg.data.val_split, train=False, root=cfg.data.root)
-    dets = predict_dataset(model, val, batch_size=cfg.train.batch_size, device=device, precision=cfg.train.precision,
+    dets = predict_dataset(model, val, batch_size=cfg.train.batch_size, device=device, precision=precision,
                            progress=opts.progress, desc="predict")
     write_detection_files(val, dets, out / "detections")
     result = evaluate_detections(val, dets)
@@ -99,21 +99,22 @@ def run_demo(opts: DemoOptions) -> Path:
 
     t3 = time.perf_counter()
     figures = render_figures(model, cfg, val, pick_frames(val, [], opts.num_figures), out / "figures", device=device,
-                             precision=cfg.train.precision, score_threshold=opts.score_threshold,
+                             precision=precision, score_threshold=opts.score_threshold,
                              detections={d.frame_id: d for d in dets})
     timings["figures"] = time.perf_counter() - t3
     timings["total"] = time.perf_counter() - t0
 
     table = format_result(result)
     print(table)
-    report = _report(out, cfg, sim, summary, result, table, figures, timings, opts)
+    report = _report(out, cfg, sim, summary, result, table, figures, timings, opts, precision, describe(device))
     print(f"mvfan demo: entire-area 3D mAP {result.metrics['entire_area']['mAP']['3d']['r11']:.2f} "
           f"(driving corridor {result.metrics['driving_corridor']['mAP']['3d']['r11']:.2f}) after "
           f"{timings['total']:.0f} s; report: {report}")
     return report
 
 
-def _report(out: Path, cfg, sim, summary, result, table: str, figures: List[Path], timings: dict, opts: DemoOptions) -> Path:
+def _report(out: Path, cfg, sim, summary, result, table: str, figures: List[Path], timings: dict, opts: DemoOptions,
+            precision: str, machine) -> Path:
     m = result.metrics
     lines = [
         "# mvfan demo",
@@ -124,8 +125,8 @@ def _report(out: Path, cfg, sim, summary, result, table: str, figures: List[Path
         "",
         f"* Entire annotated area, 3D mAP (AP|R11): **{m['entire_area']['mAP']['3d']['r11']:.2f}**",
         f"* Driving corridor, 3D mAP (AP|R11): **{m['driving_corridor']['mAP']['3d']['r11']:.2f}**",
-        f"* Training: {summary.steps} steps of {cfg.train.batch_size} frames, {cfg.train.precision}, "
-        f"{summary.wall_s:.0f} s on {platform.machine()} ({torch.get_num_threads()} threads, torch {torch.__version__})",
+        f"* Training: {summary.steps} steps of {cfg.train.batch_size} frames, {precision}, "
+        f"{summary.wall_s:.0f} s on {machine.line()}",
         "* Wall time: " + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items()),
         "",
         "## Evaluation (AP|R11, AP|R40 in brackets, percent)",

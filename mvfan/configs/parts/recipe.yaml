@@ -20,8 +20,13 @@ train:
   div_factor: 10.0
   final_div_factor: 10000.0
   momentum_range: [0.85, 0.95]
-  # fp32, bf16 (autocast; fast on CPUs with AMX and on recent GPUs) or fp16 (CUDA AMP).
-  precision: fp32
+  # auto: bf16 where the device computes it natively (CPUs with AMX or AVX512-BF16, GPUs with bf16),
+  # fp32 elsewhere (bf16 is emulated, and several times slower, on other CPUs); or fp32, bf16
+  # (autocast), fp16 (CUDA AMP).
+  precision: auto
+  # Layout and convolution kernels of the 2D networks: auto (measured once per machine, cached),
+  # native (channels_last, torch's kernels), gemm (channels_last, GEMM weight gradients), contiguous.
+  kernels: auto
   # DataLoader workers per process; seed of weights, frame order and augmentations.
   num_workers: 2
   seed: 0

@@ -63,6 +63,7 @@ train:
   final_div_factor: 10000.0
   momentum_range: [0.85, 0.95]
   precision: bf16
+  kernels: auto
   num_workers: 2
   seed: 0
   eval_every_epochs: 1

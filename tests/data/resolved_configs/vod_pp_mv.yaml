@@ -67,7 +67,8 @@ train:
   div_factor: 10.0
   final_div_factor: 10000.0
   momentum_range: [0.85, 0.95]
-  precision: fp32
+  precision: auto
+  kernels: auto
   num_workers: 2
   seed: 0
   eval_every_epochs: 5
