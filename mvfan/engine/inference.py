@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import List, Optional, Sequence
+from typing import List, Optional, Sequence, Union
 
 import torch
 from tqdm import tqdm
@@ -12,6 +12,7 @@ from mvfan.data.collate import collate
 from mvfan.data.dataset import RadarDataset
 from mvfan.data.vod import VodDataset
 from mvfan.engine.distributed import DistContext, all_gather_objects
+from mvfan.engine.kernels import KernelPlan
 from mvfan.engine.precision import autocast
 from mvfan.errors import PathLike
 from mvfan.eval.detection_files import write_astyx_detections, write_vod_detections
@@ -38,11 +39,13 @@ def predict_batch(model: torch.nn.Module, batch: Batch, device: torch.device, pr
 @torch.no_grad()
 def predict_dataset(model: torch.nn.Module, dataset: RadarDataset, *, batch_size: int = 8, device: torch.device,
                     precision: str = "fp32", ctx: Optional[DistContext] = None, num_workers: int = 0,
-                    progress: bool = False, desc: str = "predict", optimize: bool = True) -> List[Detections]:
+                    progress: bool = False, desc: str = "predict", optimize: bool = True,
+                    kernels: Union[str, KernelPlan] = "auto") -> List[Detections]:
     """Detections of every frame of ``dataset``, in its order (empty frames give empty Detections).
 
     With ``optimize`` (the default) an inference copy of the model runs
-    (:func:`mvfan.model.optimize.optimize_for_inference`: equal outputs within rounding, faster).
+    (:func:`mvfan.model.optimize.optimize_for_inference`: equal outputs within rounding, faster),
+    its 2D networks in the layout ``kernels`` gives (a setting, or a training run's plan).
 
     With several ranks each runs its share (frames ``rank::world_size``) and every rank gets the
     whole list back. The model's training flag is restored afterwards.
@@ -54,7 +57,9 @@ def predict_dataset(model: torch.nn.Module, dataset: RadarDataset, *, batch_size
     inner.eval()
     # The optimised copy (folded BatchNorm, channels_last, stored bf16 weights) for fp32 and bf16;
     # fp16 (CUDA) runs the model itself under autocast.
-    net = optimize_for_inference(inner, precision, device=device) if optimize and precision in ("fp32", "bf16") else inner
+    net = inner
+    if optimize and precision in ("fp32", "bf16"):
+        net = optimize_for_inference(inner, precision, device=device, kernels=kernels)
     mine: List[Detections] = []
     try:
         loader = _batches(dataset, indices, batch_size, num_workers)

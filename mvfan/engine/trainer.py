@@ -3,6 +3,7 @@
 A run lives in one folder::
 
     RUN_DIR/config.yaml            the resolved config (loads back unchanged)
+    RUN_DIR/runtime.json           the precision and kernel plan the run uses, and the machines it ran on
     RUN_DIR/checkpoints/last.pt    everything needed to continue (written atomically)
     RUN_DIR/checkpoints/best.pt    model + config of the best validation so far
     RUN_DIR/metrics.jsonl          training and validation records (engine/logging.py)
@@ -22,6 +23,7 @@ back) and is counted; ``train.max_nonfinite_steps`` of them in a row stop the ru
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import shutil
 import sys
@@ -38,10 +40,12 @@ from mvfan.config import Config, config_to_dict, dump_config
 from mvfan.data.build import build_checked_dataset
 from mvfan.data.collate import collate
 from mvfan.engine import checkpoint as ckpt
-from mvfan.engine.distributed import DistContext, mean_over_ranks, setup, teardown
+from mvfan.engine.distributed import DistContext, all_gather_objects, mean_over_ranks, setup, teardown
 from mvfan.engine.inference import predict_dataset
 from mvfan.engine.logging import MetricsLogger
-from mvfan.engine.precision import autocast, check_precision, make_grad_scaler
+from mvfan.engine.kernels import KernelPlan, apply_plan, choose_plan
+from mvfan.engine.machine import describe
+from mvfan.engine.precision import autocast, check_precision, make_grad_scaler, resolve_precision
 from mvfan.engine.runtime import NonFiniteSteps, StopFlag, deterministic_on_cpu, kill_point, snapshot_batchnorm
 from mvfan.engine.sampler import TrainBatchSampler, steps_per_epoch
 from mvfan.errors import MvfanError
@@ -49,10 +53,11 @@ from mvfan.eval.protocol import HEADLINE_METRIC, ProtocolResult, metric_at
 from mvfan.eval.run import evaluate_detections
 from mvfan.model import build_model
 from mvfan.model.norm import recompute_batchnorm_stats
+from mvfan.sim.files import write_atomic
 
 __all__ = ["NonFiniteStepsError", "RunOptions", "TrainSummary", "Trainer", "train"]
 
-RUN_ARTEFACTS = ("checkpoints", "tensorboard", "eval", "metrics.jsonl", "config.yaml")
+RUN_ARTEFACTS = ("checkpoints", "tensorboard", "eval", "metrics.jsonl", "config.yaml", "runtime.json")
 
 
 class NonFiniteStepsError(MvfanError):
@@ -119,7 +124,8 @@ class Trainer:
         self.cfg, self.run_dir, self.options, self.ctx = cfg, run_dir, options, ctx
         t = cfg.train
         self.device = ctx.device
-        check_precision(t.precision, self.device)
+        self.precision, self.precision_reason = self._precision(resume_state)
+        check_precision(self.precision, self.device)
         self.train_ds, self.val_ds = self._checked_datasets(options.data_root or cfg.data.root)
         self.num_workers = t.num_workers if options.num_workers is None else options.num_workers
         self.micro = t.micro_batch_size or t.batch_size // ctx.world_size
@@ -135,9 +141,10 @@ class Trainer:
 
         torch.manual_seed(t.seed)
         model = build_model(cfg).to(self.device)
-        # The 2D networks run channels_last (weights too, so AdamW's state and DDP's gradient
-        # buckets follow): several times faster bf16 steps with oneDNN, faster with cuDNN.
-        model.use_channels_last(self.device)
+        # The layout and kernels of the 2D networks, measured for this machine (weights are stored in
+        # that layout, so AdamW's state and DDP's gradient buckets follow).
+        self.kernel_plan = self._kernel_plan(model, resume_state)
+        apply_plan(model, self.kernel_plan)
         self.model = model
         self.optimizer = torch.optim.AdamW(model.parameters(), lr=t.lr / t.div_factor, weight_decay=t.weight_decay,
                                            betas=(t.momentum_range[1], 0.999))
@@ -145,7 +152,7 @@ class Trainer:
             self.optimizer, max_lr=t.lr, total_steps=self.total_steps, pct_start=t.pct_start, div_factor=t.div_factor,
             final_div_factor=t.final_div_factor, base_momentum=t.momentum_range[0], max_momentum=t.momentum_range[1],
         )
-        self.scaler = make_grad_scaler(t.precision, self.device)
+        self.scaler = make_grad_scaler(self.precision, self.device)
         self.step = self.epoch = self.step_in_epoch = self.saved_step = 0
         self.nonfinite = NonFiniteSteps(t.max_nonfinite_steps)
         self.best: Optional[Dict[str, Any]] = None
@@ -156,6 +163,51 @@ class Trainer:
         self.ddp = self._wrap(model)
         self.logger = MetricsLogger(run_dir, enabled=ctx.is_main, resume_step=self.step if resume_state is not None else None,
                                     drop_val_at=self.step if self.pending_validation else None)
+
+    # ------------------------------------------------------------------ precision and kernels
+
+    def _precision(self, resume_state: Optional[Dict[str, Any]]):
+        """The run's precision: a resumed run keeps the one it started with (its results depend on it)."""
+        saved = (resume_state or {}).get("runtime", {})
+        if saved.get("precision") and saved.get("device_type") == self.device.type:
+            resolve_precision(saved["precision"], self.device, what="train.precision", warn=self.ctx.is_main)
+            return saved["precision"], f"{saved.get('precision_reason', 'chosen')} when the run started"
+        return resolve_precision(self.cfg.train.precision, self.device, what="train.precision", warn=self.ctx.is_main)
+
+    def _kernel_plan(self, model: torch.nn.Module, resume_state: Optional[Dict[str, Any]]) -> KernelPlan:
+        """The kernel plan: a resumed run's own, else chosen here (measured by rank 0, shared with the others)."""
+        saved = (resume_state or {}).get("runtime", {})
+        if saved.get("kernels") and saved.get("device_type") == self.device.type:
+            return KernelPlan.from_dict(saved["kernels"], source="kept from the run's start")
+        plan = None
+        if self.ctx.is_main:
+            plan = choose_plan(model, self.device, self.precision, self.cfg.train.kernels, training=True,
+                               log=lambda line: print(f"mvfan train: {line}", file=sys.stderr, flush=True))
+        if self.ctx.distributed:
+            plan = all_gather_objects(plan, self.ctx)[0]
+        return plan
+
+    def runtime_record(self) -> Dict[str, Any]:
+        """What runtime.json and the checkpoints hold about how the run computes."""
+        return {"precision": self.precision, "precision_reason": self.precision_reason, "kernels": self.kernel_plan.as_dict(),
+                "device_type": self.device.type}
+
+    def announce(self) -> None:
+        """Print the machine, precision and kernels once, and record them in RUN_DIR/runtime.json."""
+        if not self.ctx.is_main:
+            return
+        machine = describe(self.device)
+        print(f"mvfan train: {machine.line()}\nmvfan train: precision {self.precision} ({self.precision_reason}); "
+              f"kernels: {self.kernel_plan.describe()}", file=sys.stderr, flush=True)
+        path = self.run_dir / "runtime.json"
+        record = self.runtime_record()
+        try:
+            sessions = json.loads(path.read_text()).get("sessions", []) if path.is_file() else []
+        except (OSError, ValueError, AttributeError):
+            sessions = []
+        record["sessions"] = sessions + [{"started_at_step": self.step, "time": time.strftime("%Y-%m-%d %H:%M:%S"),
+                                          "machine": machine.as_dict()}]
+        write_atomic(path, json.dumps(record, indent=1) + "\n")
 
     # ------------------------------------------------------------------ state
 
@@ -212,6 +264,7 @@ class Trainer:
             "epoch": self.epoch, "step_in_epoch": self.step_in_epoch, "total_steps": self.total_steps,
             "best": self.best, "elapsed_s": elapsed, "validate": self.options.validate,
             "pending_validation": self.pending_validation, "dropped_frames": self.dropped_frames,
+            "runtime": self.runtime_record(),
         }
         if full:
             state.update(optimizer=self.optimizer.state_dict(), scheduler=self.scheduler.state_dict(),
@@ -255,7 +308,7 @@ class Trainer:
             batch = batch.to(self.device)
             sync = nullcontext() if not self.ctx.distributed or j == n - 1 else self.ddp.no_sync()
             with sync:
-                with autocast(t.precision, self.device):
+                with autocast(self.precision, self.device):
                     output = self.ddp(batch.points)
                 losses = inner.loss(output, batch)
                 scaled = losses.total / n
@@ -319,7 +372,7 @@ class Trainer:
             return
         loader = self._loader(self.epoch, 0, whole_batches=True)
         batches = (b for i, b in zip(range(n), loader))
-        precision = self.cfg.train.precision
+        precision = self.precision
 
         def forward(model, batch):
             with autocast(precision, self.device):
@@ -333,7 +386,7 @@ class Trainer:
             return None
         self.precise_bn()
         dets = predict_dataset(self.model, self.val_ds, batch_size=self.micro, device=self.device,
-                               precision=self.cfg.train.precision, ctx=self.ctx, num_workers=self.num_workers,
+                               precision=self.precision, kernels=self.kernel_plan, ctx=self.ctx, num_workers=self.num_workers,
                                # A bar nested in the training bar is only readable on a terminal.
                                progress=self.options.progress and self.ctx.is_main and sys.stderr.isatty(), desc="validate")
         kill_point("validation")
@@ -376,6 +429,7 @@ class Trainer:
                 print(f"mvfan train: {self.run_dir} finished all {self.total_steps} steps already; nothing to resume")
             return TrainSummary(self.run_dir, self.step, self.total_steps, self.best, None, self.elapsed_before, self.nonfinite.total,
                                 is_main=self.ctx.is_main)
+        self.announce()
         start = time.perf_counter()
         elapsed = lambda: self.elapsed_before + time.perf_counter() - start  # noqa: E731
         final: Optional[ProtocolResult] = None

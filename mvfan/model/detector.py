@@ -27,7 +27,7 @@ from mvfan.model.anchors import AnchorGenerator
 from mvfan.model.assigner import assign_batch
 from mvfan.model.bev_backbone import BevBackbone
 from mvfan.model.losses import HeadLossConfig, anchor_head_loss, sigmoid_focal_loss
-from mvfan.model.multiview import _MIN_CHANNELS_LAST_CPU, ViewEncoder
+from mvfan.model.multiview import ViewEncoder
 from mvfan.model.positional_map import PositionalMap
 from mvfan.model.postprocess import decode_detections
 from mvfan.model.radar_backbone import RadarFeatureBackbone
@@ -140,24 +140,17 @@ class MVFAN(nn.Module):
         self._anchor_cache: Dict[Tuple[Tuple[int, int], str], Tuple[Tensor, Tensor]] = {}
 
     def use_channels_last(self, device: torch.device) -> bool:
-        """Store the 2D networks' weights channels_last and run them that way (faster convolutions
-        with oneDNN and cuDNN, in training as in inference). Returns whether the BEV backbone does.
+        """Store the 2D networks' weights channels_last and run them that way, with torch's kernels
+        (the ``native`` kernel plan, :mod:`mvfan.engine.kernels`). Returns whether the BEV backbone does.
 
         On the CPU a network narrower than 16 channels keeps the default layout (torch 2.13's
-        oneDNN backward of narrow channels_last convolutions corrupts memory, see multiview.py).
+        oneDNN backward of narrow channels_last convolutions corrupts memory, see mvfan/ops/conv.py).
         """
-        device = torch.device(device)
-        for view in (self.bev_view, self.cyl_view):
-            if view is not None and view.resnet is not None and view.resnet.uses_channels_last(device):
-                view.resnet.stages.to(memory_format=torch.channels_last)
-        convs = [m for m in self.backbone.modules() if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d))]
-        narrow = min(min(c.in_channels, c.out_channels) for c in convs) < _MIN_CHANNELS_LAST_CPU
-        if device.type == "cpu" and narrow:
-            return False
-        self.backbone.to(memory_format=torch.channels_last)
-        self.head.to(memory_format=torch.channels_last)
-        self.backbone.channels_last = True
-        return True
+        from mvfan.engine.kernels import apply_plan, choose_plan
+
+        plan = choose_plan(self, device, "fp32", "native")
+        apply_plan(self, plan)
+        return plan.parts["backbone"].channels_last
 
     # ------------------------------------------------------------------ forward
 

@@ -13,21 +13,18 @@ the sum are evaluated at the pillars' pixels only (see :class:`MultiScaleResNet`
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import List, Sequence
+from typing import List, Optional, Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from mvfan.model.pfn import PillarFeatureNet, PointBatchNorm1d, cylinder_coords, decorate_bev, decorate_cylinder, decorated_channels
+from mvfan.ops.conv import MIN_CHANNELS_LAST_CPU, Conv2d
 from mvfan.ops.pillarize import Pillars, pillar_to_points, pillarize, scatter_to_canvas
 from mvfan.structures import GridSpec
 
 _BN_EPS = 1e-3
-# torch 2.13's CPU (oneDNN) backward of a strided 1x1 convolution on a channels_last input with
-# fewer than 16 channels corrupts memory (a segfault or "double free" a few steps later; 2, 4, 8 and
-# 12 channels reproduce it, 16 and up do not). Narrow CPU ResNets therefore keep the default layout.
-_MIN_CHANNELS_LAST_CPU = 16
 _BN_MOMENTUM = 0.01
 
 
@@ -54,14 +51,14 @@ class BasicBlock(nn.Module):
 
     def __init__(self, in_channels: int, out_channels: int, stride: int = 1) -> None:
         super().__init__()
-        self.conv1 = nn.Conv2d(in_channels, out_channels, kernel_size=3, stride=stride, padding=1, bias=False)
+        self.conv1 = Conv2d(in_channels, out_channels, kernel_size=3, stride=stride, padding=1, bias=False)
         self.bn1 = nn.BatchNorm2d(out_channels, eps=_BN_EPS, momentum=_BN_MOMENTUM)
-        self.conv2 = nn.Conv2d(out_channels, out_channels, kernel_size=3, stride=1, padding=1, bias=False)
+        self.conv2 = Conv2d(out_channels, out_channels, kernel_size=3, stride=1, padding=1, bias=False)
         self.bn2 = nn.BatchNorm2d(out_channels, eps=_BN_EPS, momentum=_BN_MOMENTUM)
         self.shortcut: nn.Module = nn.Identity()
         if stride != 1 or in_channels != out_channels:
             self.shortcut = nn.Sequential(
-                nn.Conv2d(in_channels, out_channels, kernel_size=1, stride=stride, bias=False),
+                Conv2d(in_channels, out_channels, kernel_size=1, stride=stride, bias=False),
                 nn.BatchNorm2d(out_channels, eps=_BN_EPS, momentum=_BN_MOMENTUM),
             )
 
@@ -71,6 +68,18 @@ class BasicBlock(nn.Module):
         y = self.bn2(self.conv2(y))  # (B, C_out, H', W')
         y += self.shortcut(x)  # (B, C_out, H', W')
         return F.relu(y, inplace=True)  # (B, C_out, H', W')
+
+
+def _gather_pixels(x: Tensor, batch: Tensor, rows: Tensor, cols: Tensor) -> Tensor:
+    """(B, C, H, W) map -> (P, C) values at the given pixels, gathered in the map's memory layout.
+
+    The gather's backward writes a zero map of the layout it indexed; in the map's own layout that
+    gradient adds to the convolutions' at full speed (across layouts each add was several times
+    slower: 120 ms for a 64-channel BEV map of two Astyx frames).
+    """
+    if x.is_contiguous(memory_format=torch.channels_last):
+        return x.permute(0, 2, 3, 1)[batch, rows, cols]  # (B, H, W, C) -> (P, C)
+    return x[batch, :, rows, cols]  # (P, C): advanced indices around a slice put P first
 
 
 class MultiScaleResNet(nn.Module):
@@ -110,10 +119,15 @@ class MultiScaleResNet(nn.Module):
             self.up_norms.append(PointBatchNorm1d(out_channels, eps=_BN_EPS, momentum=_BN_MOMENTUM))
             previous, width = stride, channels
         self.crop_in_eval = True
+        # The stages' layout, set by a kernel plan (mvfan.engine.kernels); None: channels_last
+        # except on the CPU for networks narrower than MIN_CHANNELS_LAST_CPU (see mvfan/ops/conv.py).
+        self.channels_last: Optional[bool] = None
 
     def uses_channels_last(self, device: torch.device) -> bool:
-        """Whether the stages run in channels_last layout on ``device`` (faster convs on CPU and GPU)."""
-        return device.type != "cpu" or min(self.stage_widths) >= _MIN_CHANNELS_LAST_CPU
+        """Whether the stages run in channels_last layout on ``device``."""
+        if self.channels_last is not None:
+            return self.channels_last
+        return device.type != "cpu" or min(self.stage_widths) >= MIN_CHANNELS_LAST_CPU
 
     def stage_maps(self, canvas: Tensor) -> List[Tensor]:
         """(B, C_in, H, W) -> the stage outputs, stage s of shape (B, C_s, ceil(H / s), ceil(W / s))."""
@@ -151,7 +165,7 @@ class MultiScaleResNet(nn.Module):
         rc = pillars.pillar_rc  # (P, 2)
         if self.training or not self.crop_in_eval:
             maps = self.stage_maps(canvas)
-            return [x[pillars.pillar_batch, :, rc[:, 0] // s, rc[:, 1] // s] for x, s in zip(maps, self.strides)]
+            return [_gather_pixels(x, pillars.pillar_batch, rc[:, 0] // s, rc[:, 1] // s) for x, s in zip(maps, self.strides)]
         height, width = canvas.shape[-2:]
         step, halo = self.strides[-1], self.crop_halo()
         counts = torch.bincount(pillars.pillar_batch, minlength=canvas.shape[0]).tolist()

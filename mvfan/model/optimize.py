@@ -6,8 +6,9 @@ computes in evaluation, faster:
 * every BatchNorm that follows a 2D convolution (the view ResNets, the BEV backbone and its
   transposed convs) is folded into the convolution's weights and bias (an evaluation-mode BN
   is a per-channel affine map, so the fold is exact up to rounding);
-* the 2D networks (view ResNets, BEV backbone, anchor head) run in the channels_last layout with
-  their weights stored channels_last, so oneDNN / cuDNN need no layout conversions per call;
+* the 2D networks (view ResNets, BEV backbone, anchor head) run in the layout measured fastest for
+  the machine (:mod:`mvfan.engine.kernels`; channels_last on every CPU and GPU measured so far) with
+  their weights stored that way, so oneDNN / cuDNN need no layout conversions per call;
 * with ``precision="bf16"`` the 2D networks' weights are stored in bf16 once, instead of being
   cast by autocast on every forward, and the forward runs under bf16 autocast, except the
   Positional Map and the radar backbone, which run in fp32: on this CPU bf16 autocast made them
@@ -26,11 +27,12 @@ The copy is for inference only: it refuses ``train()``.
 from __future__ import annotations
 
 import copy
-from typing import List, Optional, Sequence
+from typing import List, Optional, Sequence, Union
 
 import torch
 from torch import nn
 
+from mvfan.engine.kernels import KernelPlan, apply_plan, choose_plan
 from mvfan.engine.precision import autocast
 from mvfan.model.bev_backbone import BevBackbone
 from mvfan.model.detector import MVFAN, ModelOutput
@@ -85,12 +87,10 @@ def _fold_model(model: MVFAN) -> None:
                 _fold_sequential(seq)
 
 
-def _image_modules(model: MVFAN, device: torch.device) -> List[nn.Module]:
-    """The 2D networks that run channels_last on ``device``."""
+def _image_modules(model: MVFAN) -> List[nn.Module]:
+    """The 2D networks (their convolutions store bf16 weights in bf16 inference)."""
     mods: List[nn.Module] = [model.backbone, model.head]
-    for view in (model.bev_view, model.cyl_view):
-        if view is not None and view.resnet is not None and view.resnet.uses_channels_last(device):
-            mods.append(view.resnet.stages)
+    mods += [view.resnet.stages for view in (model.bev_view, model.cyl_view) if view is not None and view.resnet is not None]
     return mods
 
 
@@ -100,12 +100,14 @@ class InferenceModel(nn.Module):
     Attributes:
         model: the optimised copy.
         precision: "fp32" or "bf16"; the forward enters the matching autocast itself.
+        kernel_plan: the layout of its 2D networks (:mod:`mvfan.engine.kernels`).
     """
 
-    def __init__(self, model: MVFAN, precision: str) -> None:
+    def __init__(self, model: MVFAN, precision: str, kernel_plan: Optional[KernelPlan] = None) -> None:
         super().__init__()
         self.model = model
         self.precision = precision
+        self.kernel_plan = kernel_plan
 
     @property
     def classes(self) -> Sequence[str]:
@@ -126,15 +128,19 @@ class InferenceModel(nn.Module):
 
 
 def optimize_for_inference(model: MVFAN, precision: str = "fp32", *, device: Optional[torch.device] = None,
-                           channels_last: bool = True, fold_bn: bool = True, point_ops_fp32: bool = True) -> InferenceModel:
+                           kernels: Union[str, KernelPlan] = "auto", fold_bn: bool = True,
+                           point_ops_fp32: bool = True) -> InferenceModel:
     """An optimised evaluation-only copy of ``model`` (the model itself is not changed).
 
     Args:
         model: a trained MVFAN (any ablation), in either mode.
         precision: "fp32" or "bf16" (fp16 inference: run the reference model under autocast).
         device: where the copy runs (default: the model's device).
-        channels_last: run the 2D networks channels_last (skipped on the CPU for view ResNets
-            narrower than 16 channels, see multiview.py).
+        kernels: the layout of the 2D networks: a ``train.kernels`` setting (``auto``: the faster of
+            channels_last and the default layout for each part, measured once per machine on the
+            forward pass; ``native`` and ``gemm``: channels_last; ``contiguous``) or a
+            :class:`KernelPlan` (a training run's: validation keeps the run's layouts). On the CPU
+            networks narrower than 16 channels keep the default layout (see mvfan/ops/conv.py).
         fold_bn: fold the BatchNorms of the 2D networks into their convolutions.
         point_ops_fp32: with bf16, run the Positional Map and the radar backbone in fp32 (faster on
             radar-sized point sets, and closer to the fp32 model).
@@ -147,14 +153,12 @@ def optimize_for_inference(model: MVFAN, precision: str = "fp32", *, device: Opt
     fast.requires_grad_(False)
     if fold_bn:
         _fold_model(fast)
-    for module in _image_modules(fast, device):
-        if channels_last:
-            module.to(memory_format=torch.channels_last)
-        if precision == "bf16":
+    if precision == "bf16":
+        for module in _image_modules(fast):
             for conv in module.modules():
                 if isinstance(conv, (nn.Conv2d, nn.ConvTranspose2d)):
                     conv.to(torch.bfloat16)
-    fast.backbone.channels_last = channels_last
+    plan = kernels if isinstance(kernels, KernelPlan) else choose_plan(fast, device, precision, kernels, training=False)
+    apply_plan(fast, plan)
     fast.fp32_point_ops = precision == "bf16" and point_ops_fp32
-    return InferenceModel(fast, precision).eval()
-
+    return InferenceModel(fast, precision, plan).eval()

@@ -1,0 +1,324 @@
+"""Memory layout and convolution kernels of the 2D networks, chosen for the machine by measurement.
+
+Which layout and which weight-gradient kernels are fastest depends on the CPU, the precision and
+the layer widths, by factors of 2 to 6 (benchmarks/RESULTS.md): oneDNN's bf16 AMX kernels want
+channels_last; on an AVX2 CPU its float32 weight gradients of channels_last convolutions run at a
+quarter of the FMA peak, where the GEMM formulation of :mod:`mvfan.ops.conv` runs near it. So the
+choice is made per network part and per machine:
+
+* parts: ``views`` (the ResNets of the BEV and cylinder views) and ``backbone`` (the BEV backbone
+  and the anchor head);
+* candidates on the CPU: channels_last with torch's kernels (``native``), channels_last with GEMM
+  weight gradients (``gemm``, training only) and the default layout (``contiguous``); parts
+  narrower than 16 channels stay in the default layout (multiview.py says why);
+* ``auto`` times every candidate on the part itself (its real widths, the canvas cropped to at most
+  :data:`PROBE_PIXELS`, forward and backward while training, alternating candidates, median of
+  :data:`PROBE_ROUNDS`), once per machine: the result is cached in ``kernels.json`` under
+  ``$MVFAN_CACHE_DIR`` (default ``$XDG_CACHE_HOME/mvfan``, ``~/.cache/mvfan``), keyed by CPU,
+  instruction-set limits, threads, torch version, precision and the part's shape;
+* on GPUs ``auto`` is channels_last with the library's kernels (cuDNN), without a probe.
+
+Every candidate computes the same function; they differ in float rounding only (summation order).
+A training run records its plan in the run folder and the checkpoint and keeps it when resumed.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import os
+import statistics
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Dict, List, Mapping, Optional, Tuple
+
+import torch
+from torch import Tensor, nn
+
+from mvfan.engine.machine import ISA_ENV, describe
+from mvfan.engine.precision import autocast
+from mvfan.errors import MvfanError
+from mvfan.model.anchor_head import AnchorHead
+from mvfan.ops.conv import MIN_CHANNELS_LAST_CPU, WEIGHT_GRADS, Conv2d, ConvTranspose2d
+from mvfan.ops.pillarize import canvas_axes
+from mvfan.sim.files import write_atomic
+
+__all__ = ["KERNEL_SETTINGS", "PARTS", "KernelPlan", "PartPlan", "apply_plan", "cache_path", "choose_plan"]
+
+KERNEL_SETTINGS = ("auto", "native", "gemm", "contiguous")
+PARTS = ("views", "backbone")
+# The probe runs every network at batch 1 on its whole canvas (up to this many pixels): on a
+# crop of 128 x 128 the layouts' fixed costs hid a 5x difference of the full-size convolutions.
+PROBE_PIXELS = 160_000
+PROBE_ROUNDS = 2
+# Candidates whose first (warm-up) run took this many times the fastest one's are not timed further.
+PRUNE_FACTOR = 3.0
+
+
+@dataclass(frozen=True)
+class PartPlan:
+    """How one part runs: its memory layout and the weight gradients of its convolutions."""
+
+    channels_last: bool
+    weight_grad: str = "native"
+
+    def __post_init__(self) -> None:
+        if self.weight_grad not in WEIGHT_GRADS:
+            raise MvfanError(f"kernel plan: weight_grad must be one of {WEIGHT_GRADS}, got {self.weight_grad!r}")
+
+    @property
+    def label(self) -> str:
+        layout = "channels_last" if self.channels_last else "contiguous"
+        return f"{layout} + GEMM weight gradients" if self.weight_grad == "gemm" else layout
+
+
+@dataclass(frozen=True)
+class KernelPlan:
+    """The layout and kernels of each part, and where the choice came from.
+
+    Attributes:
+        parts: part name -> :class:`PartPlan` (only the parts the model has).
+        source: ``measured``, ``cached`` (measured earlier on this machine), ``set`` (an explicit
+            setting) or ``device`` (the GPU rule).
+        timings_ms: the probe's median time per part and candidate (a string for candidates left
+            out after the warm-up; empty when not measured).
+    """
+
+    parts: Dict[str, PartPlan]
+    source: str
+    timings_ms: Dict[str, Dict[str, object]] = field(default_factory=dict)
+
+    def as_dict(self) -> Dict[str, object]:
+        return {"parts": {k: asdict(v) for k, v in self.parts.items()}, "source": self.source, "timings_ms": self.timings_ms}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, object], source: Optional[str] = None) -> "KernelPlan":
+        try:
+            parts = {str(k): PartPlan(bool(v["channels_last"]), str(v["weight_grad"])) for k, v in dict(d["parts"]).items()}
+            return cls(parts, source or str(d.get("source", "set")), {str(k): dict(v) for k, v in dict(d.get("timings_ms", {})).items()})
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
+            raise MvfanError(f"kernel plan: malformed record {d!r}: {e}") from None
+
+    def describe(self) -> str:
+        """One line: ``views channels_last, backbone channels_last + GEMM weight gradients (measured)``."""
+        return ", ".join(f"{k} {v.label}" for k, v in self.parts.items()) + f" ({self.source})"
+
+
+# --------------------------------------------------------------------------- applying a plan
+
+
+def _part_modules(model: nn.Module) -> Dict[str, List[nn.Module]]:
+    """The modules of each part of an MVFAN (only parts with 2D networks)."""
+    views = [v.resnet for v in (model.bev_view, model.cyl_view) if v is not None and v.resnet is not None]
+    parts = {"views": views, "backbone": [model.backbone, model.head]}
+    return {k: v for k, v in parts.items() if v}
+
+
+def _narrow(modules: List[nn.Module]) -> bool:
+    """A network (the head's 1x1 convs aside, which run as one GEMM) narrower than MIN_CHANNELS_LAST_CPU."""
+    convs = [m for mod in modules if not isinstance(mod, AnchorHead)
+             for m in mod.modules() if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d))]
+    return bool(convs) and min(min(c.in_channels, c.out_channels) for c in convs) < MIN_CHANNELS_LAST_CPU
+
+
+def _set_part(modules: List[nn.Module], plan: PartPlan) -> None:
+    fmt = torch.channels_last if plan.channels_last else torch.contiguous_format
+    for mod in modules:
+        mod.to(memory_format=fmt)
+        for m in mod.modules():
+            if isinstance(m, (Conv2d, ConvTranspose2d)):
+                m.weight_grad = plan.weight_grad
+            if hasattr(m, "channels_last"):  # BevBackbone, MultiScaleResNet: the layout of their inputs
+                m.channels_last = plan.channels_last
+
+
+def apply_plan(model: nn.Module, plan: KernelPlan) -> None:
+    """Lay out and configure the model's 2D networks as ``plan`` says (weights stored in that layout)."""
+    model = getattr(model, "module", model)
+    for name, modules in _part_modules(model).items():
+        if name in plan.parts:
+            _set_part(modules, plan.parts[name])
+
+
+# --------------------------------------------------------------------------- choosing a plan
+
+
+def _candidates(narrow: bool, training: bool) -> Dict[str, PartPlan]:
+    if narrow:
+        out = {"contiguous": PartPlan(False)}
+        if training:
+            out["contiguous+gemm"] = PartPlan(False, "gemm")
+        return out
+    out = {"channels_last": PartPlan(True)}
+    if training:
+        out["channels_last+gemm"] = PartPlan(True, "gemm")
+    out["contiguous"] = PartPlan(False)
+    return out
+
+
+def _fixed(setting: str, narrow: bool, device: torch.device) -> PartPlan:
+    cl = not (narrow and device.type == "cpu") and setting != "contiguous"
+    return PartPlan(cl, "gemm" if setting == "gemm" else "native")
+
+
+def _canvas_hw(grid, cap: int) -> Tuple[int, int]:
+    rows, cols = canvas_axes(grid)
+    h, w = grid.shape[rows], grid.shape[cols]
+    while h * w > cap:  # keep the aspect; halve the longer side
+        if h >= w:
+            h = max(1, h // 2)
+        else:
+            w = max(1, w // 2)
+    return h, w
+
+
+def _probe_inputs(model: nn.Module, part: str, device: torch.device, cap: int) -> List[Tuple[nn.Module, Tuple[int, ...], Optional[Tuple[int, ...]]]]:
+    """(module, canvas shape, radar-map shape) of every network of a part, batch 1, cropped."""
+    if part == "views":
+        out = []
+        for view in (model.bev_view, model.cyl_view):
+            if view is not None and view.resnet is not None:
+                h, w = _canvas_hw(view.grid, cap)
+                out.append((view.resnet, (1, view.resnet.stage_widths[0], h, w), None))
+        return out
+    h, w = _canvas_hw(model.bev_grid, cap)
+    extra = (1, model.backbone.extra_channels, h, w) if model.backbone.extra_channels else None
+    return [(model.backbone, (1, model.backbone.in_channels, h, w), extra)]
+
+
+def _inputs(inputs, device: torch.device, channels_last: bool, training: bool) -> List[Tuple[Tensor, Optional[Tensor]]]:
+    fmt = torch.channels_last if channels_last else torch.contiguous_format
+    gen = torch.Generator(device="cpu").manual_seed(0)
+
+    def rand(shape):
+        return torch.randn(shape, generator=gen).to(device).contiguous(memory_format=fmt)
+
+    return [(rand(shape).requires_grad_(training), None if extra is None else rand(extra)) for _, shape, extra in inputs]
+
+
+def _run_part(part: str, modules: List[nn.Module], inputs: List[Tuple[Tensor, Optional[Tensor]]], precision: str,
+              device: torch.device, training: bool, grads: Dict[int, List[Tensor]]) -> None:
+    """One forward (and backward) of a part's copy."""
+    for i, (canvas, radar) in enumerate(inputs):
+        with torch.set_grad_enabled(training), autocast(precision, device):
+            if part == "views":
+                outs = modules[i].stage_maps(canvas)
+            else:
+                head = modules[-1](modules[0](canvas, radar))
+                outs = [head.cls_logits, head.box_deltas, head.dir_logits]
+        if training:
+            if i not in grads:
+                gen = torch.Generator(device="cpu").manual_seed(1)
+                grads[i] = [torch.randn(o.shape, generator=gen).to(device) for o in outs]
+            torch.autograd.backward(outs, [g.to(o.dtype) for o, g in zip(outs, grads[i])])
+
+
+def _measure(model: nn.Module, part: str, candidates: Dict[str, PartPlan], precision: str, device: torch.device,
+             training: bool, cap: int, rounds: int) -> Tuple[Dict[str, float], Dict[str, float]]:
+    """(median ms of each candidate timed, warm-up ms of every candidate); candidates far slower
+    than the fastest in the warm-up are not timed further."""
+    shapes = _probe_inputs(model, part, device, cap)
+    copies: Dict[str, List[nn.Module]] = {}
+    inputs: Dict[str, List[Tuple[Tensor, Optional[Tensor]]]] = {}
+    for name, plan in candidates.items():
+        mods = [copy.deepcopy(m) for m in _part_modules(model)[part]]
+        _set_part(mods, plan)
+        for m in mods:
+            m.train(training)
+        copies[name] = mods
+        inputs[name] = _inputs(shapes, device, plan.channels_last, training)
+    grads: Dict[int, List[Tensor]] = {}
+
+    def run(name: str) -> float:
+        start = time.perf_counter()
+        _run_part(part, copies[name], inputs[name], precision, device, training, grads)
+        return time.perf_counter() - start
+
+    first = {name: run(name) for name in candidates}  # warm-up: oneDNN builds its kernels on first use
+    order = [n for n in candidates if first[n] <= PRUNE_FACTOR * min(first.values())]
+    times: Dict[str, List[float]] = {name: [] for name in order}
+    for r in range(rounds):  # alternating, so that machine noise hits every candidate alike
+        for name in (order if r % 2 == 0 else order[::-1]):
+            times[name].append(run(name))
+    return {name: 1000.0 * statistics.median(v) for name, v in times.items()}, {n: 1000.0 * first[n] for n in candidates}
+
+
+def cache_path() -> Path:
+    """Where measured plans are kept: ``$MVFAN_CACHE_DIR/kernels.json`` (default ``$XDG_CACHE_HOME/mvfan``, ``~/.cache/mvfan``)."""
+    base = os.environ.get("MVFAN_CACHE_DIR") or os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "mvfan")
+    return Path(base) / "kernels.json"
+
+
+def _cache_key(model: nn.Module, part: str, precision: str, device: torch.device, training: bool, cap: int) -> str:
+    info = describe(device)
+    shapes = [(repr(m), s, e) for m, s, e in _probe_inputs(model, part, device, cap)]
+    env = ",".join(f"{k}={os.environ.get(k, '')}" for k in ISA_ENV)
+    text = f"{info.name}|{info.isa}|{env}|{info.threads}|{info.torch}|{precision}|{'train' if training else 'infer'}|{part}|{shapes}"
+    return hashlib.sha1(text.encode()).hexdigest()
+
+
+def _read_cache(path: Path) -> Dict[str, object]:
+    try:
+        data = json.loads(path.read_text())
+        return data if isinstance(data, dict) else {}
+    except (OSError, ValueError):
+        return {}
+
+
+def _write_cache(path: Path, key: str, record: Dict[str, object]) -> None:
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        data = _read_cache(path)
+        data[key] = record
+        write_atomic(path, json.dumps(data, indent=1, sort_keys=True))
+    except OSError:
+        pass  # an unwritable cache only means measuring again next time
+
+
+def choose_plan(model: nn.Module, device: torch.device, precision: str, setting: str = "auto", *, training: bool = True,
+                use_cache: bool = True, cap: int = PROBE_PIXELS, rounds: int = PROBE_ROUNDS,
+                log: Optional[Callable[[str], None]] = None) -> KernelPlan:
+    """The plan for ``model`` on ``device`` at a resolved ``precision``.
+
+    Args:
+        setting: ``auto`` (measured, cached per machine), ``native``, ``gemm`` or ``contiguous``
+            (the same for every part; parts narrower than 16 channels keep the default layout on the CPU).
+        training: choose for training (forward and backward) or for inference (forward only).
+        log: called with a line when a part is measured.
+    """
+    if setting not in KERNEL_SETTINGS:
+        raise MvfanError(f"train.kernels: expected one of {', '.join(KERNEL_SETTINGS)}, got {setting!r}")
+    model = getattr(model, "module", model)
+    device = torch.device(device)
+    parts = _part_modules(model)
+    if setting != "auto" or device.type != "cpu":
+        rule = setting if setting != "auto" else "native"
+        return KernelPlan({k: _fixed(rule, _narrow(v), device) for k, v in parts.items()}, "set" if setting != "auto" else "device")
+    chosen: Dict[str, PartPlan] = {}
+    timings: Dict[str, Dict[str, object]] = {}
+    sources = set()
+    path = cache_path()
+    cached = _read_cache(path) if use_cache else {}
+    for part, modules in parts.items():
+        candidates = _candidates(_narrow(modules), training)
+        key = _cache_key(model, part, precision, device, training, cap)
+        record = cached.get(key) if isinstance(cached.get(key), dict) else None
+        if record is not None and record.get("choice") in candidates:
+            chosen[part], timings[part] = candidates[record["choice"]], dict(record.get("timings_ms", {}))
+            sources.add("cached")
+            continue
+        if log is not None:
+            log(f"measuring the kernels of the {part} ({', '.join(candidates)}; {precision}, "
+                f"{'training' if training else 'inference'})")
+        ms, warm = _measure(model, part, candidates, precision, device, training, cap, rounds)
+        best = min(ms, key=ms.get)
+        timings[part] = {k: round(ms[k], 2) if k in ms else f"> {round(warm[k] / PRUNE_FACTOR, 2)} (warm-up {round(warm[k], 2)})"
+                         for k in candidates}
+        chosen[part] = candidates[best]
+        sources.add("measured")
+        if use_cache:
+            _write_cache(path, key, {"choice": best, "timings_ms": timings[part], "measured": time.strftime("%Y-%m-%d %H:%M")})
+    source = "measured" if "measured" in sources else "cached" if sources else "set"
+    return KernelPlan(chosen, source, timings)
