@@ -1,10 +1,11 @@
 """Inference latency per frame (the speed issue): `mvfan bench` over every input, model and
 precision, then the scaling run, printed as the Markdown tables of benchmarks/RESULTS.md.
 
-    python benchmarks/bench_latency.py [--frames 30] [--warmup 5] [--reference] [--json-out FILE]
+    python benchmarks/bench_latency.py [--frames 30] [--warmup 5] [--precisions fp32,bf16] [--reference] [--json-out FILE]
 
-Each configuration runs in a fresh process (see mvfan/bench.py); the MVFAN / PointPillars ratios
-come from the same run.
+Each configuration runs in its own process, the models of one input in alternating blocks of
+frames (see mvfan/bench.py); the MVFAN / PointPillars ratios come from the same run, and the
+tables name the machine and the precision.
 """
 
 from __future__ import annotations
@@ -15,13 +16,15 @@ import sys
 
 import torch
 
-from mvfan.bench import BenchOptions, format_results, ratios, run_bench
+from mvfan.bench import PRECISIONS, BenchOptions, _tables, format_results, ratios, run_bench, split_names
 
 
 def markdown(results, scaling) -> str:
-    lines = ["| input | model | precision | points | median ms | p90 ms | FPS | peak MB | stages (median ms) |",
+    m = results["machine"]
+    lines = [f"Machine: {m['name']} ({m['isa']}; kernels {m['kernels']}; {m['threads']} threads; torch {m['torch']}).", "",
+             "| input | model | precision | points | median ms | p90 ms | FPS | peak MB | stages (median ms) |",
              "|---|---|---|---|---|---|---|---|---|"]
-    for name, models in results.items():
+    for name, models in _tables(results).items():
         for model, precisions in models.items():
             for precision, f in precisions.items():
                 stages = ", ".join(f"{k} {v:.1f}" for k, v in f["stages_ms"].items())
@@ -44,13 +47,16 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=30)
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--scaling-frames", type=int, default=3)
+    ap.add_argument("--precisions", default="fp32,bf16", help="comma-separated precisions (default fp32,bf16; auto: the machine's)")
     ap.add_argument("--reference", action="store_true", help="time the plain model instead of the optimised path")
     ap.add_argument("--json-out", help="also write all figures to this JSON file")
     args = ap.parse_args()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads", flush=True)
-    results = run_bench(BenchOptions(frames=args.frames, warmup=args.warmup, reference=args.reference))
+    precisions = split_names(args.precisions, PRECISIONS, "precisions")
+    results = run_bench(BenchOptions(frames=args.frames, warmup=args.warmup, reference=args.reference, precisions=precisions))
     print(format_results(results), flush=True)
-    scaling = run_bench(BenchOptions(frames=args.scaling_frames, warmup=1, reference=args.reference, scaling=True))
+    scaling = run_bench(BenchOptions(frames=args.scaling_frames, warmup=1, reference=args.reference, scaling=True,
+                                     precisions=precisions))
     print(format_results(scaling), flush=True)
     print()
     print(markdown(results, scaling))

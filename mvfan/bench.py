@@ -1,8 +1,9 @@
 """`mvfan bench`: end-to-end latency per frame of PointPillars and MVFAN, with a per-stage breakdown.
 
 For every selected input (``vod_1scan``, ``vod_5scan``, ``astyx``), model (``pointpillars``,
-``mvfan``) and precision (``fp32``, ``bf16``) one fresh worker process builds the model of the
-built-in config (``vod_pointpillars`` / ``vod_mvfan``, 5 accumulated scans for ``vod_5scan``;
+``mvfan``) and precision (``auto``: bf16 where the machine computes it natively, else fp32; or
+``fp32``, ``bf16``) one worker process builds the model of the built-in config
+(``vod_pointpillars`` / ``vod_mvfan``, 5 accumulated scans for ``vod_5scan``;
 ``astyx_pointpillars`` / ``astyx_mvfan``), then runs batch-1 inference frame by frame:
 
 * ``preprocess``: reading the frame from disk, the dataset's filters and range crop, collation;
@@ -12,9 +13,13 @@ built-in config (``vod_pointpillars`` / ``vod_mvfan``, 5 accumulated scans for `
 * ``decode``: score threshold, box decoding and per-class rotated NMS.
 
 End-to-end latency is the sum; median and p90 are taken over the timed frames after warm-up.
-Peak memory is the worker's peak resident set (the whole process: Python, torch, data, model) on
-the CPU, or the peak allocated device memory on CUDA. A process per configuration keeps each
-figure its own. VoD inputs are simulated; Astyx inputs are the real frames when ``--astyx-root``
+The workers of one input are alive together and run their timed frames in alternating blocks
+(``ROUNDS`` of them, the order reversed every round), so that a noisy machine slows every model
+alike and the MVFAN / PointPillars ratio survives it. Peak memory is the worker's peak resident set
+(the whole process: Python, torch, data, model) on the CPU, or the peak allocated device memory
+on CUDA: a process per configuration keeps each figure its own. The JSON names the machine
+(CPU model, instruction sets, the kernels torch runs, native bf16, threads) and, per figure, the
+precision and why it was chosen, and the layout of the 2D networks. VoD inputs are simulated; Astyx inputs are the real frames when ``--astyx-root``
 holds the release, else simulated. Weights are random (seeded): latency does not depend on them,
 except that NMS gets fewer boxes than a trained model gives (``decode_full_ms``, decoding with
 every anchor above a zero threshold, bounds that cost).
@@ -45,7 +50,8 @@ from mvfan.errors import MvfanError
 
 INPUTS = ("vod_1scan", "vod_5scan", "astyx")
 MODELS = ("pointpillars", "mvfan")
-PRECISIONS = ("fp32", "bf16")
+PRECISIONS = ("auto", "fp32", "bf16")
+ROUNDS = 5
 STAGES = ("preprocess", "bev_view", "cyl_view", "positional_map", "radar_backbone", "bev_backbone", "head", "other", "decode")
 _HOOKED = {"bev_view": "bev_view", "cyl_view": "cyl_view", "pos_map": "positional_map", "radar_backbone": "radar_backbone",
            "backbone": "bev_backbone", "head": "head"}
@@ -141,86 +147,120 @@ def _scaled_frames(dataset, counts: Sequence[int], seed: int = 0):
     return frames
 
 
-def run_worker(job: Dict[str, Any]) -> Dict[str, Any]:
-    """Time one (input, model, precision) configuration in this process; returns the figures."""
-    import torch
+class _Worker:
+    """One (input, model, precision) configuration, built and warmed up, timing frames on request."""
 
-    from mvfan.config import load_config
-    from mvfan.data.build import build_dataset
-    from mvfan.data.collate import collate
-    from mvfan.engine.precision import autocast
-    from mvfan.model import build_model
-    from mvfan.model.optimize import optimize_for_inference
+    def __init__(self, job: Dict[str, Any]) -> None:
+        import torch
 
-    if job["retain_memory"]:
-        from mvfan.engine.memory import retain_freed_memory
+        from mvfan.config import load_config
+        from mvfan.data.build import build_dataset
+        from mvfan.model import build_model
+        from mvfan.model.optimize import optimize_for_inference
 
-        retain_freed_memory()
-    if job.get("threads"):
-        torch.set_num_threads(int(job["threads"]))
-    device = torch.device(job["device"])
-    overrides = ["data.num_scans=5"] if job["input"] == "vod_5scan" else []
-    cfg = load_config(config_name(job["input"], job["model"]), overrides)
-    dataset = build_dataset(cfg, job["split"], train=False, root=job["root"])
-    if len(dataset) == 0:
-        raise MvfanError(f"bench: split {job['split']} of {job['root']} has no frames")
-    torch.manual_seed(0)
-    model = build_model(cfg).to(device).eval()
-    precision = job["precision"]
-    if job["reference"]:
-        net, inner = model, model
-    else:
-        net = optimize_for_inference(model, precision, device=device)
-        inner = net.model
-    timer = _StageTimer(inner, device)
-    scaled = _scaled_frames(dataset, [job["points"]] * (job["frames"] + job["warmup"])) if job.get("points") else None
-    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
-    rows: List[Dict[str, float]] = []
-    points: List[int] = []
-    with torch.no_grad():
-        for i in range(job["warmup"] + job["frames"]):
-            timer.ms.clear()
-            t0 = time.perf_counter()
-            frame = scaled[i] if scaled is not None else dataset[i % len(dataset)]
-            batch = collate([frame])
-            batch_points = batch.points.to(device)
-            sync()
-            t1 = time.perf_counter()
-            with autocast(precision if job["reference"] else "fp32", device):
-                output = net(batch_points)
-            sync()
-            t2 = time.perf_counter()
-            net.decode(output, batch.frame_ids)
-            sync()
-            t3 = time.perf_counter()
-            if i < job["warmup"]:
-                continue
-            forward = (t2 - t1) * 1e3
-            row = {"preprocess": (t1 - t0) * 1e3, **timer.ms, "decode": (t3 - t2) * 1e3}
-            row["other"] = forward - sum(timer.ms.values())
-            row["total"] = (t3 - t0) * 1e3
-            rows.append(row)
-            points.append(frame.points.shape[0])
-        # The cost of NMS with many boxes: every anchor above a zero threshold, nms_pre_max a class.
-        inner_decode = dict(inner.decode_kwargs)
-        inner.decode_kwargs = {**inner_decode, "score_threshold": 0.0}
-        t = time.perf_counter()
-        net.decode(output, batch.frame_ids)
-        sync()
-        decode_full = (time.perf_counter() - t) * 1e3
-        inner.decode_kwargs = inner_decode
+        if job["retain_memory"]:
+            from mvfan.engine.memory import retain_freed_memory
+
+            retain_freed_memory()
+        if job.get("threads"):
+            torch.set_num_threads(int(job["threads"]))
+        self.job = job
+        self.device = device = torch.device(job["device"])
+        overrides = ["data.num_scans=5"] if job["input"] == "vod_5scan" else []
+        cfg = load_config(config_name(job["input"], job["model"]), overrides)
+        self.dataset = build_dataset(cfg, job["split"], train=False, root=job["root"])
+        if len(self.dataset) == 0:
+            raise MvfanError(f"bench: split {job['split']} of {job['root']} has no frames")
+        torch.manual_seed(0)
+        model = build_model(cfg).to(device).eval()
+        self.kernels = "reference model, default layout"
+        if job["reference"]:
+            self.net, self.inner = model, model
+        else:
+            self.net = optimize_for_inference(model, job["precision"], device=device)
+            self.inner = self.net.model
+            self.kernels = self.net.kernel_plan.describe()
+        self.timer = _StageTimer(self.inner, device)
+        self.scaled = _scaled_frames(self.dataset, [job["points"]] * (job["frames"] + job["warmup"])) if job.get("points") else None
+        self.sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+        self.index = 0
+        self.last = None
+        self.frames(job["warmup"])
+
+    def frames(self, n: int) -> Dict[str, List]:
+        """Time the next ``n`` frames: their per-stage rows (ms) and point counts."""
+        import torch
+
+        from mvfan.data.collate import collate
+        from mvfan.engine.precision import autocast
+
+        rows: List[Dict[str, float]] = []
+        points: List[int] = []
+        with torch.no_grad():
+            for _ in range(n):
+                self.timer.ms.clear()
+                t0 = time.perf_counter()
+                i, self.index = self.index, self.index + 1
+                frame = self.scaled[i % len(self.scaled)] if self.scaled is not None else self.dataset[i % len(self.dataset)]
+                batch = collate([frame])
+                batch_points = batch.points.to(self.device)
+                self.sync()
+                t1 = time.perf_counter()
+                with autocast(self.job["precision"] if self.job["reference"] else "fp32", self.device):
+                    output = self.net(batch_points)
+                self.sync()
+                t2 = time.perf_counter()
+                self.net.decode(output, batch.frame_ids)
+                self.sync()
+                t3 = time.perf_counter()
+                row = {"preprocess": (t1 - t0) * 1e3, **self.timer.ms, "decode": (t3 - t2) * 1e3}
+                row["other"] = (t2 - t1) * 1e3 - sum(self.timer.ms.values())
+                row["total"] = (t3 - t0) * 1e3
+                rows.append(row)
+                points.append(frame.points.shape[0])
+                self.last = (output, batch.frame_ids)
+        return {"rows": rows, "points": points}
+
+    def finish(self) -> Dict[str, Any]:
+        """Peak memory, the decoding cost with many boxes, and what ran (machine, kernels)."""
+        import torch
+
+        from mvfan.engine.machine import describe
+
+        with torch.no_grad():
+            # The cost of NMS with many boxes: every anchor above a zero threshold, nms_pre_max a class.
+            output, frame_ids = self.last
+            saved = dict(self.inner.decode_kwargs)
+            self.inner.decode_kwargs = {**saved, "score_threshold": 0.0}
+            t = time.perf_counter()
+            self.net.decode(output, frame_ids)
+            self.sync()
+            decode_full = (time.perf_counter() - t) * 1e3
+            self.inner.decode_kwargs = saved
+        return {"peak_mem_mb": _peak_memory_mb(self.device), "decode_full_ms": decode_full, "threads": torch.get_num_threads(),
+                "kernels": self.kernels, "machine": describe(self.device).as_dict()}
+
+
+def _figures(job: Dict[str, Any], rows: List[Dict[str, float]], points: List[int], final: Dict[str, Any]) -> Dict[str, Any]:
     totals = sorted(r["total"] for r in rows)
     stages = {s: statistics.median(r.get(s, 0.0) for r in rows) for s in STAGES if any(s in r for r in rows)}
     return {
-        "median_ms": statistics.median(totals),
-        "p90_ms": _percentile(totals, 0.9),
-        "peak_mem_mb": _peak_memory_mb(device),
-        "stages_ms": stages,
-        "decode_full_ms": decode_full,
-        "points_mean": statistics.mean(points),
-        "frames": len(rows),
-        "threads": torch.get_num_threads(),
+        "median_ms": statistics.median(totals), "p90_ms": _percentile(totals, 0.9), "peak_mem_mb": final["peak_mem_mb"],
+        "stages_ms": stages, "decode_full_ms": final["decode_full_ms"], "points_mean": statistics.mean(points),
+        "frames": len(rows), "threads": final["threads"], "precision_reason": job["precision_reason"], "kernels": final["kernels"],
     }
+
+
+def serve(job: Dict[str, Any]) -> None:
+    """Worker loop: build and warm up, then time ``N`` frames for each line ``N`` on stdin (one JSON line
+    back each); ``end`` prints the final record and returns."""
+    worker = _Worker(job)
+    print(json.dumps({"ready": True}), flush=True)
+    for line in sys.stdin:
+        if line.strip() == "end":
+            break
+        print(json.dumps(worker.frames(int(line))), flush=True)
+    print(json.dumps(worker.finish()), flush=True)
 
 
 def _percentile(sorted_values: Sequence[float], q: float) -> float:
@@ -230,13 +270,58 @@ def _percentile(sorted_values: Sequence[float], q: float) -> float:
     return sorted_values[lo] + (sorted_values[hi] - sorted_values[lo]) * (pos - lo)
 
 
-def _spawn(job: Dict[str, Any]) -> Dict[str, Any]:
-    env = dict(os.environ)
-    proc = subprocess.run([sys.executable, "-m", "mvfan.bench", json.dumps(job)], capture_output=True, text=True, env=env)
-    if proc.returncode != 0:
-        tail = (proc.stderr or proc.stdout).strip().splitlines()[-5:]
-        raise MvfanError(f"bench: the worker for {job['input']} / {job['model']} / {job['precision']} failed:\n  " + "\n  ".join(tail))
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+class _WorkerProcess:
+    """A worker (``python -m mvfan.bench JOB``) driven over its stdin / stdout."""
+
+    def __init__(self, job: Dict[str, Any], log_dir: Path) -> None:
+        self.job = job
+        self.name = f"{job['input']} / {job['model']} / {job['precision']}"
+        self.errors = open(log_dir / f"worker_{len(list(log_dir.iterdir()))}.log", "w+")
+        self.proc = subprocess.Popen([sys.executable, "-m", "mvfan.bench", json.dumps(job)], stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, stderr=self.errors, text=True, env=dict(os.environ))
+        self._reply()  # {"ready": true} once built and warmed up
+
+    def _reply(self) -> Dict[str, Any]:
+        line = self.proc.stdout.readline()
+        if not line:
+            self.proc.wait()
+            self.errors.seek(0)
+            tail = self.errors.read().strip().splitlines()[-5:]
+            raise MvfanError(f"bench: the worker for {self.name} failed:\n  " + "\n  ".join(tail))
+        return json.loads(line)
+
+    def ask(self, command: str) -> Dict[str, Any]:
+        self.proc.stdin.write(command + "\n")
+        self.proc.stdin.flush()
+        return self._reply()
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        self.errors.close()
+
+
+def _run_group(jobs: List[Dict[str, Any]], frames: int, log_dir: Path) -> List[Dict[str, Any]]:
+    """Run configurations side by side: timed frames in alternating blocks; their figures in order."""
+    workers: List[_WorkerProcess] = []
+    try:
+        for job in jobs:  # built one after the other, so that no two warm up at once
+            workers.append(_WorkerProcess(job, log_dir))
+        rounds = max(1, min(ROUNDS, frames))
+        blocks = [frames // rounds + (1 if r < frames % rounds else 0) for r in range(rounds)]
+        collected = [{"rows": [], "points": []} for _ in workers]
+        for r, n in enumerate(blocks):
+            order = list(range(len(workers))) if r % 2 == 0 else list(range(len(workers)))[::-1]
+            for w in order:
+                got = workers[w].ask(str(n))
+                collected[w]["rows"] += got["rows"]
+                collected[w]["points"] += got["points"]
+        finals = [w.ask("end") for w in workers]
+        return [dict(_figures(job, c["rows"], c["points"], f), machine=f["machine"]) for job, c, f in zip(jobs, collected, finals)]
+    finally:
+        for w in workers:
+            w.close()
 
 
 # ---------------------------------------------------------------------------------------- driver
@@ -283,39 +368,66 @@ def _prepare_inputs(tmp: Path, opts: BenchOptions) -> Dict[str, Dict[str, str]]:
     return roots
 
 
+def resolve_precisions(names: Sequence[str], device: str) -> Dict[str, str]:
+    """Resolved precision -> why, for the requested ones (``auto`` by this machine; duplicates merged)."""
+    import torch
+
+    from mvfan.engine.precision import resolve_precision
+
+    out: Dict[str, str] = {}
+    for name in names:
+        precision, why = resolve_precision(name, torch.device(device), what="--precisions", warn=False)
+        out.setdefault(precision, why)
+    return out
+
+
 def run_bench(opts: BenchOptions, log=print) -> Dict[str, Any]:
-    """Run every selected configuration; returns ``{INPUT: {MODEL: {PRECISION: figures}}}``
-    (``--scaling``: ``{"scaling": {POINTS: {MODEL: {PRECISION: figures}}}}``)."""
+    """Run every selected configuration; returns ``{"machine": {...}, INPUT: {MODEL: {PRECISION: figures}}}``
+    (``--scaling``: ``{"machine": {...}, "scaling": {POINTS: {MODEL: {PRECISION: figures}}}}``)."""
     from tqdm import tqdm
 
     if opts.frames < 1 or opts.warmup < 0:
         raise MvfanError(f"bench: --frames must be >= 1 and --warmup >= 0, got {opts.frames} and {opts.warmup}")
+    precisions = resolve_precisions(opts.precisions, opts.device)
+    for precision, why in precisions.items():
+        log(f"precision {precision} ({why})")
     with tempfile.TemporaryDirectory(prefix="mvfan-bench-") as tmp:
         roots = _prepare_inputs(Path(tmp), opts)
+        logs = Path(tmp) / "logs"
+        logs.mkdir()
         for name, r in roots.items():
             log(f"input {name}: {r['source']}")
         base = dict(frames=opts.frames, warmup=opts.warmup, reference=opts.reference, threads=opts.threads, device=opts.device,
                     retain_memory=opts.retain_memory)
-        if opts.scaling:
-            keys = [(str(p), m, pr) for p in opts.scaling_points for m in opts.models for pr in opts.precisions]
-        else:
-            keys = [(i, m, pr) for i in opts.inputs for m in opts.models for pr in opts.precisions]
+        groups = [str(p) for p in opts.scaling_points] if opts.scaling else list(opts.inputs)
         results: Dict[str, Any] = {}
-        for key in tqdm(keys, desc="bench", unit="config", disable=not opts.progress, dynamic_ncols=True):
-            first, model, precision = key
-            if opts.scaling:
-                job = dict(base, input="astyx", model=model, precision=precision, points=int(first), **roots["astyx"])
-            else:
-                job = dict(base, input=first, model=model, precision=precision, **roots[first])
-            job.pop("source")
-            results.setdefault(first, {}).setdefault(model, {})[precision] = _spawn(job)
-        return {"scaling": results} if opts.scaling else results
+        machine = None
+        for first in tqdm(groups, desc="bench", unit="input", disable=not opts.progress, dynamic_ncols=True):
+            keys = [(m, p) for m in opts.models for p in precisions]
+            jobs = []
+            for model, precision in keys:
+                where = dict(roots["astyx"], points=int(first), input="astyx") if opts.scaling else dict(roots[first], input=first)
+                where.pop("source")
+                jobs.append(dict(base, model=model, precision=precision, precision_reason=precisions[precision], **where))
+            for (model, precision), fig in zip(keys, _run_group(jobs, opts.frames, logs)):
+                machine = fig.pop("machine")
+                results.setdefault(first, {}).setdefault(model, {})[precision] = fig
+        out: Dict[str, Any] = {"machine": machine}
+        out.update({"scaling": results} if opts.scaling else results)
+        return out
+
+
+def _tables(results: Dict[str, Any]) -> Dict[str, Any]:
+    """The ``{INPUT or POINTS: {MODEL: {PRECISION: figures}}}`` part of :func:`run_bench`'s result."""
+    if "scaling" in results:
+        return results["scaling"]
+    return {k: v for k, v in results.items() if k != "machine"}
 
 
 def ratios(results: Dict[str, Any]) -> Dict[str, Dict[str, float]]:
     """MVFAN / PointPillars median latency per input and precision (where both ran)."""
     out: Dict[str, Dict[str, float]] = {}
-    for name, models in results.items():
+    for name, models in _tables(results).items():
         if "mvfan" in models and "pointpillars" in models:
             for precision, fig in models["mvfan"].items():
                 pp = models["pointpillars"].get(precision)
@@ -328,7 +440,13 @@ def format_results(results: Dict[str, Any]) -> str:
     """The human-readable tables of :func:`run_bench`'s result."""
     lines: List[str] = []
     scaling = "scaling" in results
-    table = results["scaling"] if scaling else results
+    table = _tables(results)
+    if results.get("machine"):
+        m = results["machine"]
+        bf16 = "native bf16" if m["native_bf16"] else "no native bf16"
+        lines.append(f"machine: {m['name']} ({m['isa']}; kernels {m['kernels']}; {bf16}; {m['threads']} threads; torch {m['torch']})")
+    kernels = sorted({(model, f["kernels"]) for models in table.values() for model, per in models.items() for f in per.values()})
+    lines += [f"layout of {model}: {k}" for model, k in kernels]
     head = f"{'points' if scaling else 'input':<10}{'model':<14}{'prec':<6}{'pts':>7}{'median':>9}{'p90':>9}{'FPS':>7}{'peak MB':>9}  stages (median ms)"
     lines.append(head)
     for name, models in table.items():
@@ -349,10 +467,9 @@ def format_results(results: Dict[str, Any]) -> str:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    """Worker entry point: ``python -m mvfan.bench JOB_JSON`` prints one JSON line."""
+    """Worker entry point: ``python -m mvfan.bench JOB_JSON`` (driven over stdin / stdout, see :func:`serve`)."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    result = run_worker(json.loads(argv[0]))
-    print(json.dumps(result))
+    serve(json.loads(argv[0]))
     return 0
 
 

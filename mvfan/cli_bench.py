@@ -9,12 +9,14 @@ from mvfan.errors import MvfanError
 
 BENCH_HELP = """\
 End-to-end inference latency per frame (pre-processing, network, decoding and NMS) of
-PointPillars and MVFAN on VoD single-scan, VoD 5-scan and Astyx inputs, in fp32 and bf16: median
-and p90 over the timed frames after warm-up, a per-stage breakdown, peak memory, and the
-MVFAN / PointPillars ratio of the same run. Each configuration runs in a fresh process. VoD inputs
-are simulated; Astyx inputs are the real release when found (--astyx-root, else
-../shared/datasets/astyx_hires2019), otherwise simulated. --scaling times Astyx-like frames of
-250 to 10k points instead.
+PointPillars and MVFAN on VoD single-scan, VoD 5-scan and Astyx inputs, at the precision this
+machine computes fastest (auto; or fp32, bf16): median and p90 over the timed frames after
+warm-up, a per-stage breakdown, peak memory, and the MVFAN / PointPillars ratio of the same run.
+Each configuration runs in its own process; the processes of one input time their frames in
+alternating blocks, so that machine noise hits both models alike. The output names the machine
+(CPU, instruction sets, precision). VoD inputs are simulated; Astyx inputs are the real release
+when found (--astyx-root, else ../shared/datasets/astyx_hires2019), otherwise simulated.
+--scaling times Astyx-like frames of 250 to 10k points instead.
 """
 
 
@@ -25,7 +27,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description=BENCH_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--inputs", default=",".join(INPUTS), help=f"comma-separated inputs (default {','.join(INPUTS)})")
     p.add_argument("--models", default=",".join(MODELS), help=f"comma-separated models (default {','.join(MODELS)})")
-    p.add_argument("--precisions", default=",".join(PRECISIONS), help=f"comma-separated precisions (default {','.join(PRECISIONS)})")
+    p.add_argument("--precisions", default="auto", help=f"comma-separated precisions of {','.join(PRECISIONS)} (default auto: bf16 "
+                   "where this machine computes it natively, else fp32)")
     p.add_argument("--frames", type=int, default=30, help="timed frames per configuration (default 30)")
     p.add_argument("--warmup", type=int, default=5, help="untimed frames first (default 5)")
     p.add_argument("--astyx-root", help="the Astyx HiRes2019 release (default: ../shared/datasets/astyx_hires2019 when present)")

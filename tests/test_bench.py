@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -18,10 +19,14 @@ def test_bench_json_layout_and_ratio():
                   "--frames", "2", "--warmup", "1", "--json")
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
-    assert list(out) == ["vod_1scan"] and set(out["vod_1scan"]) == {"pointpillars", "mvfan"}
+    assert list(out) == ["machine", "vod_1scan"] and set(out["vod_1scan"]) == {"pointpillars", "mvfan"}
+    machine = out["machine"]
+    assert machine["name"] and machine["isa"] and machine["kernels"] and isinstance(machine["native_bf16"], bool)
+    assert machine["threads"] >= 1 and machine["torch"]
     for model, per in out["vod_1scan"].items():
         fig = per["bf16"]
         assert 0 < fig["median_ms"] <= fig["p90_ms"] and fig["peak_mem_mb"] > 100 and fig["frames"] == 2
+        assert fig["precision_reason"] == "set explicitly" and "backbone" in fig["kernels"]
         assert set(fig["stages_ms"]) <= set(STAGES) and {"preprocess", "bev_view", "bev_backbone", "head", "decode"} <= set(fig["stages_ms"])
         # The stages add up to the end-to-end time of a frame (medians of each, so only roughly).
         assert 0.5 * fig["median_ms"] < sum(fig["stages_ms"].values()) < 1.5 * fig["p90_ms"]
@@ -52,3 +57,22 @@ def test_percentile_interpolates_like_numpy():
     values = sorted([5.0, 1.0, 3.0, 10.0, 7.0])
     assert abs(_percentile(values, 0.9) - float(np.percentile(values, 90))) < 1e-12
     assert _percentile([4.0], 0.9) == 4.0
+
+
+def test_bench_auto_precision_follows_the_machine_and_is_named(tmp_path):
+    # Under oneDNN's AVX2 limit (what an AVX2-only CPU runs) bf16 is emulated: auto must pick fp32.
+    env = dict(os.environ, ATEN_CPU_CAPABILITY="avx2", ONEDNN_MAX_CPU_ISA="AVX2", MKL_ENABLE_INSTRUCTIONS="AVX2",
+               MVFAN_CACHE_DIR=str(tmp_path))
+    proc = subprocess.run([sys.executable, "-m", "mvfan", "bench", "--inputs", "vod_1scan", "--models", "pointpillars",
+                           "--frames", "3", "--warmup", "0", "--json"], capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert list(out["vod_1scan"]["pointpillars"]) == ["fp32"]
+    assert out["vod_1scan"]["pointpillars"]["fp32"]["precision_reason"] == "auto: no native bf16 on this CPU"
+    assert out["machine"]["native_bf16"] is False and "ONEDNN_MAX_CPU_ISA=AVX2" in out["machine"]["kernels"]
+    assert "precision fp32 (auto: no native bf16 on this CPU)" in proc.stderr
+    # The table says the same.
+    proc = subprocess.run([sys.executable, "-m", "mvfan", "bench", "--inputs", "vod_1scan", "--models", "pointpillars",
+                           "--frames", "1", "--warmup", "0", "--no-progress"], capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 0, proc.stderr
+    assert "machine: " in proc.stdout and "no native bf16" in proc.stdout and "fp32" in proc.stdout
