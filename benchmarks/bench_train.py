@@ -1,4 +1,4 @@
-"""Training-step throughput of two settings compared in one process.
+"""Training-step throughput of two settings compared in one process, and where a step's time goes.
 
 Times optimizer steps (forward, loss, backward, clip, AdamW) of a config on simulated data (or the
 real Astyx frames with --data-root) under two settings, alternating blocks of 5 steps so that
@@ -6,53 +6,130 @@ machine noise hits both alike:
 
 * ``--compare deterministic``: torch's deterministic kernels (what `mvfan train` uses on the CPU)
   against the default kernels;
-* ``--compare layout``: the 2D networks in channels_last (``MVFAN.use_channels_last``, what
-  `mvfan train` uses) against the default layout;
-* ``--compare precision``: bf16 autocast against fp32, both channels_last.
+* ``--compare layout``: the 2D networks in channels_last against the default layout (torch's kernels);
+* ``--compare precision``: bf16 autocast against fp32, both with the kernels ``auto`` picks for each;
+* ``--compare kernels``: two kernel settings of ``train.kernels`` (``--kernels A,B``, default
+  ``auto,native``: the plan measured for this machine against channels_last with torch's kernels).
+
+``--profile`` then times the stages of setting A's steps, forward and backward: the view networks,
+the Positional Map, the radar backbone, the BEV backbone, the head, the loss and the optimizer
+(backward times are the spans between the gradients reaching successive stage outputs, so the
+scatter between two stages counts to the later one).
 
     python benchmarks/bench_train.py --config demo --steps 20
-    MKL_CBWR=AUTO,STRICT MKL_DYNAMIC=FALSE python benchmarks/bench_train.py --config demo   # as mvfan train runs
-    python benchmarks/bench_train.py --config astyx_mvfan --compare layout --precision bf16 --batch-size 2 \
-        --data-root ../shared/datasets/astyx_hires2019 --split dev_train
+    python benchmarks/bench_train.py --config astyx_pointpillars --compare kernels --batch-size 2 \\
+        --data-root ../shared/datasets/astyx_hires2019 --split dev_train --profile
 
-Prints frames per second for each setting and their ratio.
+Prints the machine (CPU, instruction sets, precision), frames per second of each setting and their ratio.
 """
 
 from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import tempfile
 import time
+from dataclasses import fields, is_dataclass
 from pathlib import Path
+from typing import Dict, List
 
 import torch
 
 from mvfan.config import load_config
 from mvfan.data.build import build_dataset
 from mvfan.data.collate import collate
+from mvfan.engine.kernels import KERNEL_SETTINGS, apply_plan, choose_plan
+from mvfan.engine.machine import describe
 from mvfan.engine.memory import retain_freed_memory
-from mvfan.engine.precision import autocast
+from mvfan.engine.precision import autocast, resolve_precision
 from mvfan.model import build_model
 from mvfan.sim import write_dataset
+
+STAGES = ("bev_view", "cyl_view", "pos_map", "radar_backbone", "backbone", "head")
+
+
+def _tensors(obj) -> List[torch.Tensor]:
+    """The tensors requiring grad in a stage's output (tensors, dataclasses, tuples)."""
+    if isinstance(obj, torch.Tensor):
+        return [obj] if obj.requires_grad else []
+    if is_dataclass(obj):
+        return [t for f in fields(obj) for t in _tensors(getattr(obj, f.name))]
+    if isinstance(obj, (tuple, list)):
+        return [t for o in obj for t in _tensors(o)]
+    return []
+
+
+class StageClock:
+    """Forward and backward time per top-level stage of an MVFAN, from module and tensor hooks."""
+
+    def __init__(self, model: torch.nn.Module) -> None:
+        self.fwd: Dict[str, List[float]] = {}
+        self.bwd: Dict[str, List[float]] = {}
+        self._start: Dict[str, float] = {}
+        self._grad_at: Dict[str, float] = {}
+        self.handles = []
+        for name in STAGES:
+            module = getattr(model, name, None)
+            if module is not None:
+                self.handles.append(module.register_forward_pre_hook(self._pre(name)))
+                self.handles.append(module.register_forward_hook(self._post(name)))
+
+    def _pre(self, name):
+        def hook(module, args):
+            self._start[name] = time.perf_counter()
+        return hook
+
+    def _post(self, name):
+        def hook(module, args, output):
+            self.fwd.setdefault(name, []).append(time.perf_counter() - self._start[name])
+            for t in _tensors(output):
+                t.register_hook(self._on_grad(name))
+        return hook
+
+    def _on_grad(self, name):
+        def hook(grad):
+            self._grad_at.setdefault(name, time.perf_counter())
+        return hook
+
+    def backward_done(self, start: float, end: float) -> float:
+        """Turn one backward's hook times into per-stage spans; returns the loss's own backward."""
+        marks = sorted(self._grad_at.items(), key=lambda kv: kv[1])
+        for (name, t), nxt in zip(marks, marks[1:] + [(None, end)]):
+            self.bwd.setdefault(name, []).append(nxt[1] - t)
+        self._grad_at.clear()
+        return (marks[0][1] if marks else end) - start
+
+    def remove(self) -> None:
+        for h in self.handles:
+            h.remove()
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default="demo")
-    parser.add_argument("--compare", choices=("deterministic", "layout", "precision"), default="deterministic")
+    parser.add_argument("--compare", choices=("deterministic", "layout", "precision", "kernels"), default="kernels")
+    parser.add_argument("--kernels", default="auto,native", help="--compare kernels: two train.kernels settings A,B (default auto,native)")
     parser.add_argument("--steps", type=int, default=20, help="timed steps per setting (default 20)")
     parser.add_argument("--batch-size", type=int, default=None, help="default: the config's train.batch_size")
-    parser.add_argument("--precision", default=None, help="default: the config's train.precision")
+    parser.add_argument("--precision", default=None, help="default: the config's train.precision (auto: by the machine)")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--data-root", default=None, help="a real dataset root (default: simulated frames)")
     parser.add_argument("--split", default="train")
+    parser.add_argument("--profile", action="store_true", help="then time the stages of setting A, forward and backward")
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     # As `mvfan train` runs: freed memory kept for reuse (MVFAN_MALLOC=default: glibc's defaults).
     retained = retain_freed_memory()
-
+    device = torch.device("cpu")
     cfg = load_config(args.config)
     batch_size = args.batch_size or cfg.train.batch_size
-    precision = args.precision or cfg.train.precision
+    precision, why = resolve_precision(args.precision or cfg.train.precision, device)
+    kernel_pair = args.kernels.split(",")
+    if len(kernel_pair) != 2 or any(k not in KERNEL_SETTINGS for k in kernel_pair):
+        parser.error(f"--kernels: expected two of {', '.join(KERNEL_SETTINGS)} separated by a comma, got {args.kernels!r}")
+
     with tempfile.TemporaryDirectory() as tmp:
         root = args.data_root
         if root is None:
@@ -60,28 +137,41 @@ def main() -> None:
             write_dataset(cfg.data.dataset, root, max(60, 2 * batch_size), seed=0, progress=False)
         ds = build_dataset(cfg, args.split, train=True, root=root)
         batches = [collate([ds[(i * batch_size + j) % len(ds)] for j in range(batch_size)]) for i in range(8)]
-    device = torch.device("cpu")
     torch.use_deterministic_algorithms(True, warn_only=True)
     torch.utils.deterministic.fill_uninitialized_memory = False
     names = {"deterministic": ("deterministic kernels", "default kernels"), "layout": ("channels_last", "default layout"),
-             "precision": ("bf16", "fp32")}[args.compare]
+             "precision": ("bf16", "fp32"), "kernels": (f"kernels {kernel_pair[0]}", f"kernels {kernel_pair[1]}")}[args.compare]
+    precisions = {True: precision, False: precision}
+    if args.compare == "precision":
+        precisions = {True: "bf16", False: "fp32"}
+    settings = {True: kernel_pair[0], False: kernel_pair[1]} if args.compare == "kernels" else {True: "auto", False: "auto"}
+    if args.compare == "layout":
+        settings = {True: "native", False: "contiguous"}
     models = {}
     for setting in (True, False):
         torch.manual_seed(0)
         model = build_model(cfg).train()
-        if (args.compare != "layout" or setting) and not model.use_channels_last(device):
-            print("note: this config's BEV backbone is narrower than 16 channels and keeps the default layout on the CPU")
+        plan = choose_plan(model, device, precisions[setting], settings[setting], log=lambda m: print(f"bench_train: {m}", file=sys.stderr))
+        apply_plan(model, plan)
+        print(f"  {names[0 if setting else 1]}: {precisions[setting]}, {plan.describe()}")
         models[setting] = (model, torch.optim.AdamW(model.parameters(), lr=1e-4))
 
-    def step(setting: bool, batch) -> None:
+    def step(setting: bool, batch, clock: StageClock = None) -> Dict[str, float]:
         model, opt = models[setting]
-        with autocast(("bf16" if setting else "fp32") if args.compare == "precision" else precision, device):
+        t0 = time.perf_counter()
+        with autocast(precisions[setting], device):
             out = model(batch.points)
+        t1 = time.perf_counter()
         loss = model.loss(out, batch)
+        t2 = time.perf_counter()
         opt.zero_grad(set_to_none=True)
         loss.total.backward()
+        t3 = time.perf_counter()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
         opt.step()
+        t4 = time.perf_counter()
+        own = clock.backward_done(t2, t3) if clock is not None else 0.0
+        return {"forward": t1 - t0, "loss": t2 - t1, "backward": t3 - t2, "loss_backward": own, "optimizer": t4 - t3}
 
     def apply(setting: bool) -> None:
         if args.compare == "deterministic":
@@ -100,15 +190,43 @@ def main() -> None:
                 t = time.perf_counter()
                 step(setting, batches[(block * 5 + i) % len(batches)])
                 times[setting].append(time.perf_counter() - t)
-    torch.use_deterministic_algorithms(False)
     fps = {k: batch_size / statistics.median(v) for k, v in times.items()}
-    shown = "bf16 vs fp32" if args.compare == "precision" else precision
-    print(f"config {args.config}, batch {batch_size}, {shown}, {torch.get_num_threads()} threads, "
-          f"freed memory {'kept' if retained else 'returned (glibc defaults)'}, "
-          f"{len(times[True])} steps per setting (median)")
+    print(f"machine: {describe(device).line()}")
+    print(f"config {args.config}, batch {batch_size}, precision {precision if args.compare != 'precision' else 'bf16 vs fp32'} "
+          f"({why}), freed memory {'kept' if retained else 'returned (glibc defaults)'}, "
+          f"{len(times[True])} steps per setting (median; min-max ms)")
     for setting, name in zip((True, False), names):
-        print(f"  {name + ':':<22} {fps[setting]:6.2f} frames/s ({1000 * statistics.median(times[setting]):.0f} ms/step)")
+        ms = [1000 * v for v in times[setting]]
+        print(f"  {name + ':':<24} {fps[setting]:6.3f} frames/s ({statistics.median(ms):.0f} ms/step; {min(ms):.0f}-{max(ms):.0f})")
     print(f"  {names[0]} / {names[1]} throughput: {fps[True] / fps[False]:.3f}")
+    if args.profile:
+        profile(models[True][0], lambda b, c: step(True, b, c), batches, args.steps, batch_size)
+    torch.use_deterministic_algorithms(False)
+
+
+def profile(model, run_step, batches, steps: int, batch_size: int) -> None:
+    """Median time per stage over ``steps`` steps of the given setting, forward and backward."""
+    clock = StageClock(model)
+    totals: Dict[str, List[float]] = {}
+    for i in range(max(3, steps)):
+        for k, v in run_step(batches[i % len(batches)], clock).items():
+            totals.setdefault(k, []).append(v)
+    clock.remove()
+    med = {k: statistics.median(v) for k, v in totals.items()}
+    step_s = med["forward"] + med["loss"] + med["backward"] + med["optimizer"]
+    print(f"\nwhere a step goes (median ms over {len(totals['forward'])} steps, batch {batch_size}; {step_s * 1000:.0f} ms a step):")
+    print(f"  {'stage':<16}{'forward':>10}{'backward':>10}")
+    fwd_named = bwd_named = 0.0
+    for name in STAGES:
+        if name in clock.fwd:
+            f = statistics.median(clock.fwd[name])
+            b = statistics.median(clock.bwd[name]) if name in clock.bwd else 0.0
+            fwd_named, bwd_named = fwd_named + f, bwd_named + b
+            print(f"  {name:<16}{1000 * f:>10.1f}{1000 * b:>10.1f}")
+    print(f"  {'other forward':<16}{1000 * (med['forward'] - fwd_named):>10.1f}{'':>10}")
+    print(f"  {'loss':<16}{1000 * med['loss']:>10.1f}{1000 * med['loss_backward']:>10.1f}")
+    print(f"  {'optimizer':<16}{1000 * med['optimizer']:>10.1f}")
+    print(f"  {'total':<16}{1000 * med['forward'] + 1000 * med['loss']:>10.1f}{1000 * med['backward']:>10.1f}")
 
 
 if __name__ == "__main__":
