@@ -143,7 +143,7 @@ def test_view_encoder_shapes_with_empty_and_single_point_frames(view, use_resnet
         assert out.pillar_features.shape == (out.pillars.num_pillars, 8)
         hw = (9, 7) if view == "bev" else (15, 9)
         assert out.canvas.shape == (4, 8) + hw
-        assert out.canvas[1].abs().sum() == 0  # the empty frame
+        assert out.canvas.dense()[1].abs().sum() == 0  # the empty frame
         assert torch.isfinite(out.point_features).all()
 
 
@@ -160,8 +160,8 @@ def test_resnet_at_pillars_equals_dense_then_gather(view):
     xyz, feats, offsets = _points([30, 0, 1, 17])
     enc = _randomise_bn(_view(view)).eval()
     out = enc(xyz, feats, offsets)
-    dense = gather_from_canvas(enc.resnet.dense(out.canvas), out.pillars)  # (P, out)
-    torch.testing.assert_close(enc.resnet.at_pillars(out.canvas, out.pillars), dense, atol=1e-5, rtol=1e-5)
+    dense = gather_from_canvas(enc.resnet.dense(out.canvas.dense()), out.pillars)  # (P, out)
+    torch.testing.assert_close(enc.resnet.at_pillars(out.canvas.dense(), out.pillars), dense, atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(out.point_features, dense[out.pillars.point_pillar], atol=1e-5, rtol=1e-5)
 
 
@@ -217,6 +217,26 @@ def _dense_reference(query, key, value, offsets):
     return (w / w.sum(dim=1, keepdim=True)) @ value
 
 
+def _attention_error_bound(q, k, v, scale):
+    """(n, 1) bound on |a - b| for two float32 evaluations a, b of softmax(logsigmoid(q k^T scale)) @ v.
+
+    Each logit is a dot product of length d: its float32 value is within gamma_d * sum_i |q_i k_i|
+    * scale of the exact one (gamma_d = d u / (1 - d u), u = 2^-24), in either evaluation, whatever
+    the order of the sum (which differs between AVX2 and AVX-512 kernels). With logits near -1e4
+    that is about 1e-3, the float32 spacing there. logsigmoid(x) = x - log1p(exp(x)) moves it by
+    rounding only. A weight exp(s_j - max s) then carries two such errors per evaluation, so the two
+    evaluations' weights differ by a factor within exp(+-4 delta), delta the row's largest logit
+    error; a weighted mean of v moves by at most twice that relative change times max |v|. The
+    final sums add n rounding errors of u max |v| each.
+    """
+    u = 2.0 ** -24
+    d = q.shape[1]
+    gamma = d * u / (1 - d * u)
+    delta = (gamma * (q.abs() @ k.abs().T) * scale).amax(dim=1, keepdim=True)  # (n, 1)
+    vmax = v.abs().max()
+    return 2 * (torch.exp(4 * delta) - 1) * vmax + 4 * k.shape[0] * u * vmax
+
+
 def test_frame_attention_is_finite_where_every_sigmoid_underflows():
     """Rows whose logits all lie below about -104 made sigmoid / sum 0 / 0 (NaN) and killed training
     steps on real Astyx frames. The normalised weights are a softmax of logsigmoid: well defined there
@@ -238,10 +258,13 @@ def test_frame_attention_is_finite_where_every_sigmoid_underflows():
         assert bool(torch.isnan(_dense_reference(q, kk, v, offsets)).all())  # the literal formula: 0 / 0
         for lo, hi in ((0, 6), (6, 10)):  # the limit: softmax of the logits within the frame
             expected = torch.softmax(F.logsigmoid(logits[lo:hi, lo:hi]), dim=1) @ v[lo:hi]
-            torch.testing.assert_close(out[lo:hi].detach(), expected, atol=1e-5, rtol=1e-5)
-    # The literal formula, where it is finite, agrees to rounding.
-    torch.testing.assert_close(frame_sigmoid_attention(q * 3, k * 3, v, offsets), _dense_reference(q * 3, k * 3, v, offsets),
-                               atol=1e-6, rtol=0)
+            bound = _attention_error_bound(q[lo:hi], kk[lo:hi], v[lo:hi], scale=0.5)
+            assert bool(((out[lo:hi].detach() - expected).abs() <= bound).all()), (out[lo:hi] - expected, bound)
+    # The literal formula, where it is finite, agrees to rounding (its sigmoid weights carry the
+    # logits' errors at most as exp(logsigmoid) does: d/dx log sigmoid(x) = 1 - sigmoid(x) <= 1).
+    diff = (frame_sigmoid_attention(q * 3, k * 3, v, offsets) - _dense_reference(q * 3, k * 3, v, offsets)).abs()
+    for lo, hi in ((0, 6), (6, 10)):
+        assert bool((diff[lo:hi] <= _attention_error_bound(3 * q[lo:hi], 3 * k[lo:hi], v[lo:hi], scale=0.5)).all())
 
 
 def test_frame_attention_blocked_equals_unblocked():

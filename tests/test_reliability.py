@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import math
 from pathlib import Path
 from typing import Dict, Set
@@ -9,6 +11,8 @@ from typing import Dict, Set
 import numpy as np
 import pytest
 import torch
+
+from mvfan.ops.pillar_conv import PillarCanvas
 
 import mvfan.engine.trainer as trainer_module
 from mvfan.cli import main
@@ -50,7 +54,10 @@ def _poison(model: torch.nn.Module, step_of, loss_steps: Set[int] = frozenset(),
     weight's gradient (the loss stays finite) at ``grad_steps``; ``step_of()`` is the step being computed."""
     def canvas_hook(module, args):
         if module.training and step_of() in loss_steps:
-            return (args[0] * float("nan"), *args[1:])
+            canvas = args[0]
+            if isinstance(canvas, PillarCanvas):  # the canvas kept as its pillars' values
+                return (dataclasses.replace(canvas, values=canvas.values * float("nan")), *args[1:])
+            return (canvas * float("nan"), *args[1:])
         return None
 
     model.backbone.register_forward_pre_hook(canvas_hook)

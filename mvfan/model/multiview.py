@@ -13,7 +13,7 @@ the sum are evaluated at the pillars' pixels only (see :class:`MultiScaleResNet`
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import List, Optional, Sequence
+from typing import List, Optional, Sequence, Union
 
 import torch
 import torch.nn.functional as F
@@ -21,7 +21,8 @@ from torch import Tensor, nn
 
 from mvfan.model.pfn import PillarFeatureNet, PointBatchNorm1d, cylinder_coords, decorate_bev, decorate_cylinder, decorated_channels
 from mvfan.ops.conv import MIN_CHANNELS_LAST_CPU, Conv2d
-from mvfan.ops.pillarize import Pillars, pillar_to_points, pillarize, scatter_to_canvas
+from mvfan.ops.pillar_conv import PillarCanvas
+from mvfan.ops.pillarize import Pillars, pillar_to_points, pillarize
 from mvfan.structures import GridSpec
 
 _BN_EPS = 1e-3
@@ -37,13 +38,14 @@ class ViewFeatures:
             (the PFN feature when the ResNet is off).
         pillar_features: (P, pfn_channels) float, the PFN output, before the ResNet.
         pillars: the pillars of this view.
-        canvas: (B, pfn_channels, H, W) float, the PFN pseudo-image (zeros where no pillar).
+        canvas: the PFN pseudo-image (pfn_channels; zeros where no pillar), as its pillars' values
+            (``canvas.dense()`` gives the (B, pfn_channels, H, W) tensor).
     """
 
     point_features: Tensor
     pillar_features: Tensor
     pillars: Pillars
-    canvas: Tensor
+    canvas: PillarCanvas
 
 
 class BasicBlock(nn.Module):
@@ -62,12 +64,30 @@ class BasicBlock(nn.Module):
                 nn.BatchNorm2d(out_channels, eps=_BN_EPS, momentum=_BN_MOMENTUM),
             )
 
-    def forward(self, x: Tensor) -> Tensor:
+    def forward(self, x: Union[Tensor, PillarCanvas]) -> Tensor:
+        """(B, C_in, H, W) map or pillar canvas -> (B, C_out, ceil(H/s), ceil(W/s)).
+
+        A :class:`PillarCanvas` (the first block of a view) is convolved from its pillars, and an
+        identity shortcut adds their values at their pixels: the same result without the dense canvas.
+        """
         # In-place activations on fresh intermediates only (as torchvision's ResNet); x is untouched.
         y = F.relu(self.bn1(self.conv1(x)), inplace=True)  # (B, C_in, H, W) -> (B, C_out, H', W')
         y = self.bn2(self.conv2(y))  # (B, C_out, H', W')
-        y += self.shortcut(x)  # (B, C_out, H', W')
+        if isinstance(x, PillarCanvas) and isinstance(self.shortcut, nn.Identity):
+            batch, rows, cols, keep = x.pixels()
+            _add_at_pixels(y, batch, rows, cols, x.values[keep])  # (B, C_out, H, W) += the canvas
+        else:
+            y += self.shortcut(x)  # (B, C_out, H', W')
         return F.relu(y, inplace=True)  # (B, C_out, H', W')
+
+
+def _add_at_pixels(x: Tensor, batch: Tensor, rows: Tensor, cols: Tensor, values: Tensor) -> None:
+    """``x[b, :, r, c] += values`` in place, for (B, C, H, W) ``x`` and (P, C) values at distinct pixels."""
+    view = x.permute(0, 2, 3, 1) if x.is_contiguous(memory_format=torch.channels_last) else None
+    if view is not None:
+        view[batch, rows, cols] += values.to(x.dtype)  # (P, C) rows of the (B, H, W, C) view
+    else:
+        x[batch, :, rows, cols] += values.to(x.dtype)  # advanced indices around a slice: (P, C)
 
 
 def _gather_pixels(x: Tensor, batch: Tensor, rows: Tensor, cols: Tensor) -> Tensor:
@@ -129,9 +149,11 @@ class MultiScaleResNet(nn.Module):
             return self.channels_last
         return device.type != "cpu" or min(self.stage_widths) >= MIN_CHANNELS_LAST_CPU
 
-    def stage_maps(self, canvas: Tensor) -> List[Tensor]:
-        """(B, C_in, H, W) -> the stage outputs, stage s of shape (B, C_s, ceil(H / s), ceil(W / s))."""
-        x = canvas.contiguous(memory_format=torch.channels_last) if self.uses_channels_last(canvas.device) else canvas
+    def stage_maps(self, canvas: Union[Tensor, PillarCanvas]) -> List[Tensor]:
+        """(B, C_in, H, W) map or pillar canvas -> the stage outputs, stage s of shape (B, C_s, ceil(H / s), ceil(W / s))."""
+        x = canvas
+        if isinstance(canvas, Tensor) and self.uses_channels_last(canvas.device):
+            x = canvas.contiguous(memory_format=torch.channels_last)
         maps = []
         for stage in self.stages:
             x = stage(x)  # (B, C_s, ceil(H / s), ceil(W / s))
@@ -152,7 +174,7 @@ class MultiScaleResNet(nn.Module):
         step = self.strides[-1]
         return -(-reach // step) * step
 
-    def pillar_stage_features(self, canvas: Tensor, pillars: Pillars) -> List[Tensor]:
+    def pillar_stage_features(self, canvas: Union[Tensor, PillarCanvas], pillars: Pillars) -> List[Tensor]:
         """Every stage's map at the pixel above each pillar: a list of (P, C_s).
 
         In evaluation each frame runs the stages on the bounding box of its pillars only, widened by
@@ -179,15 +201,17 @@ class MultiScaleResNet(nn.Module):
             lo, hi = mine.min(dim=0).values.tolist(), mine.max(dim=0).values.tolist()
             r0, c0 = max(0, (lo[0] - halo) // step * step), max(0, (lo[1] - halo) // step * step)
             r1, c1 = min(height, hi[0] + 1 + halo), min(width, hi[1] + 1 + halo)
-            maps = self.stage_maps(canvas[b : b + 1, :, r0:r1, c0:c1])  # r0, c0 are multiples of every stride
+            crop = canvas.crop(b, r0, r1, c0, c1) if isinstance(canvas, PillarCanvas) else canvas[b : b + 1, :, r0:r1, c0:c1]
+            maps = self.stage_maps(crop)  # r0, c0 are multiples of every stride
             for out, x, s in zip(feats, maps, self.strides):
                 out.append(x[0, :, (mine[:, 0] - r0) // s, (mine[:, 1] - c0) // s].transpose(0, 1))  # (n, C_s)
         if start == 0:
-            return [canvas.new_zeros((0, w)) for w in self.stage_widths[1:]]
+            source = canvas.values if isinstance(canvas, PillarCanvas) else canvas
+            return [source.new_zeros((0, w)) for w in self.stage_widths[1:]]
         return [torch.cat(f, dim=0) for f in feats]
 
-    def at_pillars(self, canvas: Tensor, pillars: Pillars) -> Tensor:
-        """(B, C_in, H, W) canvas -> (P, out_channels) summed multi-scale features at the pillars' pixels."""
+    def at_pillars(self, canvas: Union[Tensor, PillarCanvas], pillars: Pillars) -> Tensor:
+        """(B, C_in, H, W) canvas (or its pillars) -> (P, out_channels) summed multi-scale features at the pillars' pixels."""
         if tuple(canvas.shape[-2:]) != tuple(pillars.canvas_hw) or canvas.shape[0] != pillars.batch_size:
             raise ValueError(f"canvas {tuple(canvas.shape)} does not match the pillars' ({pillars.batch_size}, C, {pillars.canvas_hw})")
         rc = pillars.pillar_rc  # (P, 2) canvas row, column
@@ -257,13 +281,15 @@ class ViewEncoder(nn.Module):
         self.pfn = PillarFeatureNet(decorated_channels(num_point_features, view), pfn_channels)
         self.resnet = MultiScaleResNet(pfn_channels, resnet_channels, resnet_strides, out_channels) if use_resnet else None
 
-    def forward(self, xyz: Tensor, features: Tensor, offsets: Tensor) -> ViewFeatures:
+    def forward(self, xyz: Tensor, features: Tensor, offsets: Tensor, canvas_channels_last: Optional[bool] = None) -> ViewFeatures:
         """Encode the packed points of B frames.
 
         Args:
             xyz: (N, 3) float positions (x, y, z), radar frame, metres.
             features: (N, C) float raw point features, C = ``num_point_features``.
             offsets: (B+1,) int64 frame offsets (empty frames allowed).
+            canvas_channels_last: lay the canvas out channels_last (default: as the ResNet runs;
+                without a ResNet the caller says, for the network that reads the canvas).
 
         Returns:
             :class:`ViewFeatures`; ``point_features`` is (N, out_channels).
@@ -280,8 +306,8 @@ class ViewEncoder(nn.Module):
             pillars = pillarize(cyl, offsets, self.grid, max_points_per_pillar=self.max_points_per_pillar)
             decorated = decorate_cylinder(xyz, cyl, features, pillars)  # (N, C + 8)
         pillar_features = self.pfn(decorated, pillars)  # (N, C') -> (P, pfn)
-        channels_last = self.resnet is not None and self.resnet.uses_channels_last(xyz.device)
-        canvas = scatter_to_canvas(pillar_features, pillars, channels_last)  # (P, pfn) -> (B, pfn, H, W)
+        channels_last = self.resnet.uses_channels_last(xyz.device) if self.resnet is not None else bool(canvas_channels_last)
+        canvas = PillarCanvas(pillar_features, pillars, channels_last)  # (B, pfn, H, W), kept as its (P, pfn) pillars
         if self.resnet is None:
             pillar_out = pillar_features  # (P, pfn)
         else:

@@ -36,6 +36,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from mvfan.ops.pillar_conv import PillarCanvas, conv2d_from_pillars
+
 __all__ = ["MIN_CHANNELS_LAST_CPU", "WEIGHT_GRADS", "Conv2d", "ConvTranspose2d", "autocast_dtype", "conv2d_weight_grad", "conv_transpose2d_weight_grad"]
 
 WEIGHT_GRADS = ("native", "gemm")
@@ -68,12 +70,12 @@ def _rows_nhwc(t: Tensor, pad_bottom: int, pad_right: int, pad_top: int = 0, pad
 
 
 def _accumulate(out: Tensor, g_rows: Tensor, x_rows: Tensor, offsets: Sequence[int], length: int) -> None:
-    """``out[t] = g_rows[:length]^T @ x_rows[o_t : o_t + length]`` for every tap t (fp32 sums).
+    """``out[t] = g_rows[:length]^T @ x_rows[o_t : o_t + length]`` for every tap t.
 
-    float32 inputs are summed in row chunks (cache reuse of the g chunk over the taps); lower
-    precisions in one GEMM per tap, so that each result is rounded once.
+    float32 and float64 inputs are summed in row chunks (cache reuse of the g chunk over the taps);
+    lower precisions in one GEMM per tap, so that each result is rounded once.
     """
-    if x_rows.dtype != torch.float32:
+    if x_rows.dtype not in (torch.float32, torch.float64):
         gt = g_rows[:length].t()
         for t, o in enumerate(offsets):
             out[t] = torch.mm(gt, x_rows[o : o + length]).float()
@@ -113,10 +115,11 @@ def conv2d_weight_grad(x: Tensor, grad: Tensor, weight_shape: Sequence[int], str
     taps = [(i, j) for i in range(kh) for j in range(kw)]
     offsets = {(i, j): (i // sh) * wq + j // sw for i, j in taps}
     length = g_rows.shape[0] - max(offsets.values())
-    out = torch.empty((kh * kw, c_out, c_in), dtype=torch.float32, device=x.device)
+    work = torch.promote_types(x.dtype, torch.float32)  # sums in float32 (float64 for float64 inputs)
+    out = torch.empty((kh * kw, c_out, c_in), dtype=work, device=x.device)
     for key, rows in phases.items():  # the taps reading one phase, in one pass over it
         mine = [t for t, (i, j) in enumerate(taps) if (i % sh, j % sw) == key]
-        part = torch.empty((len(mine), c_out, c_in), dtype=torch.float32, device=x.device)
+        part = torch.empty((len(mine), c_out, c_in), dtype=work, device=x.device)
         _accumulate(part, g_rows, rows, [offsets[taps[t]] for t in mine], length)
         out[mine] = part
     # (kh * kw, C_out, C_in) -> (C_out, kh, kw, C_in) = channels_last (C_out, C_in, kh, kw)
@@ -139,7 +142,7 @@ def conv_transpose2d_weight_grad(x: Tensor, grad: Tensor, weight_shape: Sequence
     x_rows = x.permute(0, 2, 3, 1).reshape(-1, c_in)  # (B * H * W, C_in)
     patches = grad.permute(0, 2, 3, 1).reshape(b, h, s, w, s, c_out).permute(0, 1, 3, 2, 4, 5)
     g_rows = patches.reshape(-1, s * s * c_out)  # (B * H * W, s * s * C_out): the s x s patch of each input pixel
-    dw = torch.mm(x_rows.t(), g_rows).float() if x.dtype != torch.float32 else torch.mm(x_rows.t(), g_rows)
+    dw = torch.mm(x_rows.t(), g_rows).to(torch.promote_types(x.dtype, torch.float32))
     # (C_in, s, s, C_out) is channels_last (C_in, C_out, s, s)
     return dw.view(c_in, s, s, c_out).permute(0, 3, 1, 2).to(x.dtype)
 
@@ -205,7 +208,8 @@ def _uses_gemm(module: nn.Module, x: Tensor) -> bool:
 
 
 class Conv2d(nn.Conv2d):
-    """``nn.Conv2d`` whose weight gradient is computed by GEMMs when ``weight_grad == "gemm"``.
+    """``nn.Conv2d`` whose weight gradient is computed by GEMMs when ``weight_grad == "gemm"``, and
+    that convolves a :class:`mvfan.ops.pillar_conv.PillarCanvas` from its pillars.
 
     The GEMM path covers ungrouped, undilated convolutions with numeric padding (anything else
     keeps torch's backward). Forward values are torch's in both modes.
@@ -213,8 +217,12 @@ class Conv2d(nn.Conv2d):
 
     weight_grad: str = "native"
 
-    def forward(self, x: Tensor) -> Tensor:
+    def forward(self, x) -> Tensor:
         plain = self.groups != 1 or self.dilation != (1, 1) or isinstance(self.padding, str) or self.padding_mode != "zeros"
+        if isinstance(x, PillarCanvas):  # the first conv over a pillar canvas: from its pillars
+            if plain:
+                return super().forward(x.dense())
+            return conv2d_from_pillars(x, self.weight, self.bias, self.stride, self.padding)
         if plain or not _uses_gemm(self, x):
             return super().forward(x)
         x, weight, bias = _cast_like_autocast(x, self.weight, self.bias)
