@@ -206,7 +206,7 @@ def _run_part(part: str, modules: List[nn.Module], inputs: List[Tuple[Tensor, Op
             if part == "views":
                 outs = modules[i].stage_maps(canvas)
             else:
-                head = modules[-1](modules[0](canvas, radar))
+                head = modules[-1](modules[0](canvas, radar, concat=False))
                 outs = [head.cls_logits, head.box_deltas, head.dir_logits]
         if training:
             if i not in grads:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import List, Sequence, Union
 
 import torch
 import torch.nn.functional as F
@@ -95,17 +96,20 @@ class AnchorHead(nn.Module):
         nn.init.normal_(self.conv_box.weight, mean=0.0, std=0.001)
         nn.init.zeros_(self.conv_box.bias)
 
-    def forward(self, feature: Tensor) -> HeadOutput:
+    def forward(self, feature: Union[Tensor, Sequence[Tensor]]) -> HeadOutput:
         """Predict.
 
         Args:
-            feature: (B, C, H, W) backbone map.
+            feature: (B, C, H, W) backbone map, or the maps whose concatenation along the channels
+                it is (:meth:`mvfan.model.bev_backbone.BevBackbone.forward_maps`).
 
         Returns:
             :class:`HeadOutput` with A_total = H * W * K, in the input's dtype.
         """
-        if feature.dim() == 4 and feature.is_contiguous(memory_format=torch.channels_last):
-            return self._fused(feature)
+        maps = [feature] if isinstance(feature, Tensor) else list(feature)
+        if all(m.dim() == 4 and m.is_contiguous(memory_format=torch.channels_last) for m in maps):
+            return self._fused(maps)
+        feature = maps[0] if len(maps) == 1 else torch.cat(maps, dim=1)
         cls = self.conv_cls(feature)  # (B, C, H, W) -> (B, K * num_classes, H, W)
         box = self.conv_box(feature)  # (B, C, H, W) -> (B, K * 7, H, W)
         direction = self.conv_dir(feature)  # (B, C, H, W) -> (B, K * num_dir_bins, H, W)
@@ -115,18 +119,25 @@ class AnchorHead(nn.Module):
             dir_logits=_flatten(direction, self.num_dir_bins),  # (B, H * W * K, num_dir_bins)
         )
 
-    def _fused(self, feature: Tensor) -> HeadOutput:
-        """The three 1x1 convs as one matrix product over the pixels of a channels_last map.
+    def _fused(self, maps: List[Tensor]) -> HeadOutput:
+        """The three 1x1 convs as matrix products over the pixels of channels_last maps.
 
         The same outputs as the convs (to float rounding), with one pass over the (wide) input
         instead of three and without oneDNN's backward of 1x1 convs with few outputs, which was
-        the slowest part of a PointPillars training step (benchmarks/RESULTS.md).
+        the slowest part of a PointPillars training step (benchmarks/RESULTS.md). Over the
+        backbone's maps one at a time (each with its columns of the weights) it also needs no
+        concatenated map, and their gradients come back contiguous.
         """
         convs = (self.conv_cls, self.conv_box, self.conv_dir)
         weight = torch.cat([c.weight.flatten(1) for c in convs])  # (K * (classes + 7 + bins), C)
         bias = torch.cat([c.bias for c in convs])
-        b = feature.shape[0]
-        out = F.linear(feature.permute(0, 2, 3, 1), weight, bias)  # (B, H, W, C) -> (B, H, W, K * (classes + 7 + bins))
+        b, start = maps[0].shape[0], 0
+        out = None
+        for m in maps:  # sum_i maps_i @ W_i^T + bias, W_i the map's columns
+            part = weight[:, start : start + m.shape[1]]
+            start += m.shape[1]
+            y = F.linear(m.permute(0, 2, 3, 1), part, bias if out is None else None)  # (B, H, W, K * (classes + 7 + bins))
+            out = y if out is None else out + y
         k = self.num_anchors_per_location
         cls, box, direction = out.split([k * self.num_classes, k * self.box_code_size, k * self.num_dir_bins], dim=-1)
         return HeadOutput(

@@ -13,13 +13,14 @@ resolution and concatenated to that stage's input.
 
 from __future__ import annotations
 
-from typing import List, Optional, Sequence
+from typing import List, Optional, Sequence, Union
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from mvfan.ops.conv import Conv2d, ConvTranspose2d
+from mvfan.ops.pillar_conv import PillarCanvas
 
 BN_EPS = 1e-3
 BN_MOMENTUM = 0.01
@@ -127,8 +128,8 @@ class BevBackbone(nn.Module):
         """Stride of the output map relative to the input canvas."""
         return self._out_stride
 
-    def _check_inputs(self, canvas: Tensor, radar_map: Optional[Tensor]) -> None:
-        if canvas.dim() != 4 or canvas.shape[1] != self.in_channels:
+    def _check_inputs(self, canvas: Union[Tensor, PillarCanvas], radar_map: Optional[Union[Tensor, PillarCanvas]]) -> None:
+        if len(canvas.shape) != 4 or canvas.shape[1] != self.in_channels:
             raise ValueError(f"BevBackbone: canvas must be (B, {self.in_channels}, H, W), got {tuple(canvas.shape)}")
         if self.extra_channels == 0:
             if radar_map is not None:
@@ -138,33 +139,47 @@ class BevBackbone(nn.Module):
         if radar_map is None or tuple(radar_map.shape) != expected:
             got = None if radar_map is None else tuple(radar_map.shape)
             raise ValueError(f"BevBackbone: built with extra_channels={self.extra_channels}, expects a radar map of shape {expected}, got {got}")
+        if isinstance(radar_map, PillarCanvas) != isinstance(canvas, PillarCanvas):
+            raise ValueError("BevBackbone: the canvas and the radar map must both be tensors or both pillar canvases")
 
-    def forward(self, canvas: Tensor, radar_map: Optional[Tensor] = None) -> Tensor:
+    def forward(self, canvas: Union[Tensor, PillarCanvas], radar_map: Optional[Union[Tensor, PillarCanvas]] = None,
+                concat: bool = True) -> Union[Tensor, List[Tensor]]:
         """Run the network.
 
         Args:
-            canvas: (B, C, H, W) float BEV pseudo-image (rows = x cells, columns = y cells).
-            radar_map: (B, R, H, W) float radar map on the same grid; required iff
-                ``extra_channels = R > 0``.
+            canvas: (B, C, H, W) float BEV pseudo-image (rows = x cells, columns = y cells), or a
+                :class:`PillarCanvas` of it: the first convolution then runs from the pillars.
+            radar_map: (B, R, H, W) float radar map on the same grid (a PillarCanvas of the same
+                pillars with a PillarCanvas); required iff ``extra_channels = R > 0``.
+            concat: concatenate the stages' upsampled maps (else return them as a list, which the
+                anchor head reads without the concatenated copy).
 
         Returns:
             (B, out_channels, ceil(H / out_stride), ceil(W / out_stride)) feature map in the input's
-            dtype (e.g. (B, 384, 160, 160) for a 320 x 320 canvas).
+            dtype (e.g. (B, 384, 160, 160) for a 320 x 320 canvas), or with ``concat=False`` the
+            stages' (B, num_upsample_filters[i], ...) maps.
         """
         self._check_inputs(canvas, radar_map)
-        if self.channels_last:
+        dense_radar = radar_map
+        if isinstance(canvas, PillarCanvas):
+            # Stage 1 runs at the canvas's resolution, where the pooling is the identity: its input is the
+            # two canvases' pillars side by side. The deeper stages pool the (narrow) dense radar map.
+            dense_radar = None if radar_map is None or len(self.blocks) == 1 else radar_map.dense()
+        elif self.channels_last:
             canvas = canvas.contiguous(memory_format=torch.channels_last)
-            radar_map = None if radar_map is None else radar_map.contiguous(memory_format=torch.channels_last)
+            dense_radar = None if radar_map is None else radar_map.contiguous(memory_format=torch.channels_last)
         x = canvas
         ups: List[Tensor] = []
         target_hw = None
         for block, deblock in zip(self.blocks, self.deblocks):
-            if radar_map is not None:
-                pooled = F.adaptive_max_pool2d(radar_map, output_size=x.shape[-2:])  # (B, R, H_i, W_i)
+            if isinstance(x, PillarCanvas):
+                x = x if radar_map is None else x.cat(radar_map)  # (P, C + R) pillars
+            elif dense_radar is not None:
+                pooled = F.adaptive_max_pool2d(dense_radar, output_size=x.shape[-2:])  # (B, R, H_i, W_i)
                 x = torch.cat([x, pooled.to(x.dtype)], dim=1)  # (B, C_i + R, H_i, W_i)
             x = block(x)  # (B, C_i + R, H_i, W_i) -> (B, F_i, H_i / s_i, W_i / s_i)
             up = deblock(x)  # (B, F_i, h, w) -> (B, U_i, h * u_i, w * u_i)
             if target_hw is None:
                 target_hw = (up.shape[-2], up.shape[-1])
             ups.append(_match_size(up, *target_hw))  # (B, U_i, H_out, W_out)
-        return torch.cat(ups, dim=1)  # (B, sum U_i, H_out, W_out)
+        return torch.cat(ups, dim=1) if concat else ups  # (B, sum U_i, H_out, W_out)

@@ -31,7 +31,8 @@ from mvfan.model.multiview import ViewEncoder
 from mvfan.model.positional_map import PositionalMap
 from mvfan.model.postprocess import decode_detections
 from mvfan.model.radar_backbone import RadarFeatureBackbone
-from mvfan.ops.pillarize import pillar_to_points, scatter_to_canvas
+from mvfan.ops.pillar_conv import PillarCanvas
+from mvfan.ops.pillarize import pillar_to_points
 from mvfan.ops.scatter import scatter_max
 from mvfan.structures import Batch, Detections, GridSpec, PointBatch
 
@@ -48,6 +49,7 @@ class ModelOutput:
             model kept, or None without the Positional Map.
         points_xyz: (N, 3) positions of the kept (in-range) points.
         point_offsets: (B+1,) frame offsets of the kept points.
+        anchor_layout: (rows, columns, anchors per cell) of the head map's anchor grid.
     """
 
     head: HeadOutput
@@ -56,6 +58,7 @@ class ModelOutput:
     aux_logits: Optional[Tensor]
     points_xyz: Tensor
     point_offsets: Tensor
+    anchor_layout: Optional[Tuple[int, int, int]] = None
 
 
 @dataclass(frozen=True)
@@ -170,7 +173,8 @@ class MVFAN(nn.Module):
         xyz, offsets = kept.xyz, kept.offsets  # (N, 3), (B+1,)
         features = (kept.points - self.feature_mean) / self.feature_std  # (N, C)
         radar = features[:, self.radar_columns]  # (N, |R|)
-        bev = self.bev_view(xyz, features, offsets)
+        # Without the multi-view ResNet the BEV canvas goes to the backbone as it is: in its layout.
+        bev = self.bev_view(xyz, features, offsets, canvas_channels_last=self.backbone.channels_last)
         aux_logits = None
         if self.multi_view:
             cyl = self.cyl_view(xyz, features, offsets)
@@ -193,17 +197,19 @@ class MVFAN(nn.Module):
             x = x.to(low)
         if self.multi_view or self.radar_assisted:
             pillar_x = scatter_max(x, bev.pillars.point_pillar, bev.pillars.num_pillars)  # (P, d0)
-            canvas = scatter_to_canvas(pillar_x, bev.pillars, self.backbone.channels_last)  # (B, d0, nx, ny)
+            canvas = PillarCanvas(pillar_x, bev.pillars, self.backbone.channels_last)  # (B, d0, nx, ny) as its pillars
         else:
             canvas = bev.canvas  # (B, 64, nx, ny)
         radar_map = None
         if self.radar_assisted:
             pillar_r = scatter_max(radar, bev.pillars.point_pillar, bev.pillars.num_pillars)  # (P, |R|)
-            radar_map = scatter_to_canvas(pillar_r, bev.pillars, self.backbone.channels_last)  # (B, |R|, nx, ny)
-        feature = self.backbone(canvas, radar_map)  # (B, 384, nx/2, ny/2)
-        head = self.head(feature)
+            radar_map = PillarCanvas(pillar_r, bev.pillars, self.backbone.channels_last)  # (B, |R|, nx, ny) as its pillars
+        maps = self.backbone(canvas, radar_map, concat=False)  # 3 x (B, 128, nx/2, ny/2), the 384-channel map in parts
+        head = self.head(maps)
+        feature = maps[0]
         anchors, anchor_classes = self._anchors(tuple(feature.shape[-2:]), feature.device)  # (A, 7), (A,)
-        return ModelOutput(head, anchors, anchor_classes, aux_logits, xyz, offsets)
+        layout = (int(feature.shape[-2]), int(feature.shape[-1]), self.anchor_generator.num_anchors_per_location)
+        return ModelOutput(head, anchors, anchor_classes, aux_logits, xyz, offsets, layout)
 
     def _point_precision(self, device: torch.device):
         """fp32 for the point-wise networks (Positional Map, radar backbone) when ``fp32_point_ops``:
@@ -226,7 +232,8 @@ class MVFAN(nn.Module):
     def loss(self, output: ModelOutput, batch: Batch) -> LossOutput:
         """L_total of Eq. loss_total for a batch whose boxes match the forward's points."""
         targets = assign_batch(anchors=output.anchors, anchor_classes=output.anchor_classes, batch=batch,
-                               matched_thresholds=self.matched_iou, unmatched_thresholds=self.unmatched_iou)
+                               matched_thresholds=self.matched_iou, unmatched_thresholds=self.unmatched_iou,
+                               layout=output.anchor_layout)
         head = anchor_head_loss(head_output=output.head, anchors=output.anchors, targets=targets, config=self.head_loss)
         ax = self.aux_loss(output, batch) if output.aux_logits is not None else head.total.new_zeros(())
         total = head.total + self.weight_ax * ax
