@@ -182,7 +182,43 @@ def test_assign_batch_stacks_frames_with_an_empty_frame():
     assert bool((classes[t.cls_target[0] == 2] == 1).all())
 
 
+def test_assign_with_the_anchor_layout_equals_scoring_every_anchor():
+    """Scoring only the anchors near a gt (candidate_anchors) changes no target."""
+    grid = GridSpec(lower=(0.0, -8.0, -3.0), upper=(16.0, 8.0, 2.0), cell_size=(0.25, 0.25, 5.0))
+    gen = AnchorGenerator(grid=grid, feature_stride=2, sizes=[CAR, PED], z_centres=[-1.0, -0.5])
+    hw = (32, 32)
+    anchors, classes = gen.anchors(hw), gen.anchor_classes(hw)
+    layout = (*hw, gen.num_anchors_per_location)
+    g = torch.Generator().manual_seed(7)
+    for trial in range(12):
+        m = int(torch.randint(0, 9, (1,), generator=g))
+        centres = torch.rand(m, 2, generator=g) * torch.tensor([18.0, 18.0]) - torch.tensor([1.0, 9.0])  # some beyond the grid
+        sizes = torch.tensor([CAR if i % 2 == 0 else PED for i in range(m)]).reshape(-1, 3)
+        yaw = (torch.rand(m, 1, generator=g) - 0.5) * 2 * math.pi
+        boxes = torch.cat([centres, torch.full((m, 1), -1.0), sizes, yaw], dim=1)
+        labels = torch.tensor([(i % 2) if i % 3 else -1 for i in range(m)], dtype=torch.int64)  # some not targets
+        batch = make_batch([boxes.tolist(), []], [labels.tolist(), []])
+        kw = dict(anchors=anchors, anchor_classes=classes, batch=batch, matched_thresholds=MATCHED, unmatched_thresholds=UNMATCHED)
+        fast, full = assign_batch(**kw, layout=layout), assign_batch(**kw)
+        for field in ("cls_target", "positive", "matched_gt", "matched_boxes"):
+            assert torch.equal(getattr(fast, field), getattr(full, field)), (trial, field)
+    # A threshold of 0 makes IoU 0 a match: then every anchor is scored, and the layout changes nothing either.
+    zero = dict(kw, unmatched_thresholds=(0.0, 0.35))
+    assert torch.equal(assign_batch(**zero, layout=layout).cls_target, assign_batch(**zero).cls_target)
+
+
 # --------------------------------------------------------------------------- head and losses
+
+
+def test_fused_head_on_channels_last_maps_equals_the_three_convs():
+    torch.manual_seed(0)
+    head = AnchorHead(in_channels=8, num_classes=3, num_anchors_per_location=6).to(memory_format=torch.channels_last)
+    x = torch.randn(2, 8, 5, 4, dtype=torch.float64)
+    head = head.double()
+    fused = head(x.contiguous(memory_format=torch.channels_last))
+    convs = head(x.contiguous())
+    for a, b in zip((fused.cls_logits, fused.box_deltas, fused.dir_logits), (convs.cls_logits, convs.box_deltas, convs.dir_logits)):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
 
 
 def test_head_layout_matches_anchors_and_prior():
@@ -287,6 +323,29 @@ def test_backbone_shapes_with_and_without_radar_maps(hw, out_hw):
         assert y.shape == (1, 12, *out_hw)
         assert not torch.equal(y, radar(canvas, radar_map * 2))  # the radar map is used
     assert torch.equal(canvas, canvas.clone())
+
+
+def test_backbone_on_pillar_canvases_equals_the_dense_canvases():
+    from mvfan.ops.pillar_conv import PillarCanvas
+    from mvfan.ops.pillarize import pillarize, scatter_to_canvas
+
+    torch.manual_seed(0)
+    net = tiny_backbone(2).double()
+    grid = GridSpec(lower=(0.0, -4.0, -3.0), upper=(8.0, 4.0, 2.0), cell_size=(0.25, 0.25, 5.0))
+    xyz = torch.rand(90, 3) * torch.tensor([8.0, 8.0, 5.0]) + torch.tensor([0.0, -4.0, -3.0])
+    pillars = pillarize(xyz, torch.tensor([0, 50, 90]), grid)
+    values = torch.randn(pillars.num_pillars, 4, dtype=torch.float64, requires_grad=True)
+    radar = torch.randn(pillars.num_pillars, 2, dtype=torch.float64)
+    for channels_last in (False, True):
+        dense = net(scatter_to_canvas(values, pillars, channels_last), scatter_to_canvas(radar, pillars, channels_last))
+        sparse = net(PillarCanvas(values, pillars, channels_last), PillarCanvas(radar, pillars, channels_last))
+        torch.testing.assert_close(sparse, dense, rtol=1e-10, atol=1e-10)
+        g = torch.randn_like(dense)
+        (gd,) = torch.autograd.grad(dense, values, g)
+        (gs,) = torch.autograd.grad(sparse, values, g)
+        torch.testing.assert_close(gs, gd, rtol=1e-10, atol=1e-10)
+    with pytest.raises(ValueError, match="both"):
+        net(PillarCanvas(values, pillars), scatter_to_canvas(radar, pillars))
 
 
 def test_backbone_defaults_and_input_errors():

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Optional, Sequence, Tuple
 
 import torch
 from torch import Tensor
@@ -59,6 +59,16 @@ class AssignResult:
         return int(self.positive.sum())
 
 
+def _nearest_rect(boxes: Tensor) -> Tensor:
+    """(n, 7) boxes -> (n, 4) ``x0 y0 x1 y1`` of each box rotated to its nearest axis."""
+    rot = boxes[:, 6] - torch.floor(boxes[:, 6] / math.pi + 0.5) * math.pi  # (n,) in [-pi/2, pi/2)
+    swap = rot.abs() >= math.pi / 4  # (n,)
+    ext_x = torch.where(swap, boxes[:, 4], boxes[:, 3])  # (n,)
+    ext_y = torch.where(swap, boxes[:, 3], boxes[:, 4])  # (n,)
+    half = torch.stack([ext_x, ext_y], dim=1) / 2  # (n, 2)
+    return torch.cat([boxes[:, 0:2] - half, boxes[:, 0:2] + half], dim=1)  # (n, 4) x0 y0 x1 y1
+
+
 def nearest_bev_iou(boxes_a: Tensor, boxes_b: Tensor) -> Tensor:
     """IoU of boxes rotated to their nearest axis (SECOND / OpenPCDet's matching IoU).
 
@@ -70,16 +80,8 @@ def nearest_bev_iou(boxes_a: Tensor, boxes_b: Tensor) -> Tensor:
         (N, M) IoU in [0, 1], in the dtype of ``boxes_a``.
     """
 
-    def nearest_rect(boxes: Tensor) -> Tensor:
-        rot = boxes[:, 6] - torch.floor(boxes[:, 6] / math.pi + 0.5) * math.pi  # (n,) in [-pi/2, pi/2)
-        swap = rot.abs() >= math.pi / 4  # (n,)
-        ext_x = torch.where(swap, boxes[:, 4], boxes[:, 3])  # (n,)
-        ext_y = torch.where(swap, boxes[:, 3], boxes[:, 4])  # (n,)
-        half = torch.stack([ext_x, ext_y], dim=1) / 2  # (n, 2)
-        return torch.cat([boxes[:, 0:2] - half, boxes[:, 0:2] + half], dim=1)  # (n, 4) x0 y0 x1 y1
-
-    ra = nearest_rect(boxes_a)  # (N, 4)
-    rb = nearest_rect(boxes_b.to(boxes_a.dtype))  # (M, 4)
+    ra = _nearest_rect(boxes_a)  # (N, 4)
+    rb = _nearest_rect(boxes_b.to(boxes_a.dtype))  # (M, 4)
     lo = torch.maximum(ra[:, None, 0:2], rb[None, :, 0:2])  # (N, M, 2)
     hi = torch.minimum(ra[:, None, 2:4], rb[None, :, 2:4])  # (N, M, 2)
     inter = (hi - lo).clamp(min=0).prod(dim=2)  # (N, M)
@@ -87,6 +89,35 @@ def nearest_bev_iou(boxes_a: Tensor, boxes_b: Tensor) -> Tensor:
     area_b = (rb[:, 2:4] - rb[:, 0:2]).prod(dim=1)  # (M,)
     union = area_a[:, None] + area_b[None, :] - inter  # (N, M)
     return inter / union.clamp(min=torch.finfo(union.dtype).tiny)
+
+
+def candidate_anchors(anchors: Tensor, gt_boxes: Tensor, layout: Tuple[int, int, int]) -> Optional[Tensor]:
+    """(A,) bool: the anchors whose nearest-axis rectangle can overlap a gt's; None: no shortcut.
+
+    Every other anchor has IoU 0 with every gt, so only these need an IoU (about 10% of a radar
+    frame's anchors). ``layout`` is the anchors' ``(rows, columns, per cell)`` grid in the order of
+    :mod:`mvfan.model.anchors` (rows are x cells, columns y cells), so each gt's candidates are the
+    cells of one row range and one column range, found by binary search on the cell centres. The
+    ranges are widened by the largest anchor half-extent and a margin, so that float rounding cannot
+    drop an anchor that touches a gt.
+    """
+    rows, cols, per_cell = layout
+    if anchors.shape[0] != rows * cols * per_cell or anchors.shape[0] == 0:
+        return None
+    xs = anchors[:: cols * per_cell, 0].contiguous()  # (rows,) x of each row of cells
+    ys = anchors[: cols * per_cell : per_cell, 1].contiguous()  # (cols,) y of each column
+    if not (bool((xs[1:] >= xs[:-1]).all()) and bool((ys[1:] >= ys[:-1]).all())):
+        return None
+    reach = float(anchors[:, 3:5].max()) / 2 + 1e-3  # at least every anchor's half-extent, and a margin
+    rect = _nearest_rect(gt_boxes.float())  # (M, 4) x0 y0 x1 y1
+    r0 = torch.searchsorted(xs, (rect[:, 0] - reach).contiguous().to(xs.dtype), side="left").tolist()
+    r1 = torch.searchsorted(xs, (rect[:, 2] + reach).contiguous().to(xs.dtype), side="right").tolist()
+    c0 = torch.searchsorted(ys, (rect[:, 1] - reach).contiguous().to(ys.dtype), side="left").tolist()
+    c1 = torch.searchsorted(ys, (rect[:, 3] + reach).contiguous().to(ys.dtype), side="right").tolist()
+    cells = torch.zeros(rows, cols, dtype=torch.bool, device=anchors.device)
+    for a, b, c, d in zip(r0, r1, c0, c1):
+        cells[a:b, c:d] = True
+    return cells.view(-1, 1).expand(-1, per_cell).reshape(-1)  # (A,)
 
 
 def _assign_class(iou: Tensor, matched: float, unmatched: float):
@@ -123,6 +154,7 @@ def assign_targets(
     gt_labels: Tensor,
     matched_thresholds: Sequence[float],
     unmatched_thresholds: Sequence[float],
+    layout: Optional[Tuple[int, int, int]] = None,
 ) -> AssignResult:
     """Assign the anchors of one frame (see the module docstring for the rule).
 
@@ -133,6 +165,9 @@ def assign_targets(
         gt_labels: (M,) int64 class index or -1 (not a target).
         matched_thresholds: positive IoU per class (len = num_classes), e.g. (0.60, 0.50, 0.50).
         unmatched_thresholds: background IoU per class, e.g. (0.45, 0.35, 0.35).
+        layout: ``(rows, columns, anchors per cell)`` of the anchor grid when the anchors come in
+            :class:`mvfan.model.anchors.AnchorGenerator`'s order: only anchors near a gt are then
+            scored (:func:`candidate_anchors`); the targets are the same.
 
     Returns:
         :class:`AssignResult` with (A,)-shaped fields.
@@ -151,11 +186,17 @@ def assign_targets(
     gt_labels = gt_labels.to(device)
     cls_target = torch.zeros(num_anchors, dtype=torch.int64, device=device)
     matched_gt = torch.full((num_anchors,), -1, dtype=torch.int64, device=device)
+    # Anchors that overlap no gt have IoU 0 with all: background, unless a threshold of 0 makes IoU 0
+    # something else (then every anchor is scored).
+    targets = gt_labels >= 0
+    near = None
+    if layout is not None and bool(targets.any()) and min(unmatched_thresholds) > 0:
+        near = candidate_anchors(anchors, gt_boxes[targets], layout)
     for c in range(len(matched_thresholds)):
         gt_idx = torch.nonzero(gt_labels == c).reshape(-1)  # (M_c,)
-        anchor_idx = torch.nonzero(anchor_classes == c).reshape(-1)  # (A_c,)
+        anchor_idx = torch.nonzero(anchor_classes == c if near is None else (anchor_classes == c) & near).reshape(-1)  # (A_c,)
         if gt_idx.numel() == 0 or anchor_idx.numel() == 0:
-            continue  # no gt of this class: its anchors stay background
+            continue  # no gt of this class (or no anchor near one): its anchors stay background
         iou = nearest_bev_iou(anchors[anchor_idx].float(), gt_boxes[gt_idx].float())  # (A_c, M_c)
         state, col = _assign_class(iou, float(matched_thresholds[c]), float(unmatched_thresholds[c]))
         cls_target[anchor_idx] = torch.where(state > 0, torch.full_like(state, c + 1), state)
@@ -174,6 +215,7 @@ def assign_batch(
     batch: Batch,
     matched_thresholds: Sequence[float],
     unmatched_thresholds: Sequence[float],
+    layout: Optional[Tuple[int, int, int]] = None,
 ) -> AssignResult:
     """:func:`assign_targets` for every frame of a batch (the same anchors for all frames).
 
@@ -193,6 +235,7 @@ def assign_batch(
             gt_labels=batch.labels_of(b),
             matched_thresholds=matched_thresholds,
             unmatched_thresholds=unmatched_thresholds,
+            layout=layout,
         )
         for b in range(batch.batch_size)
     ]
