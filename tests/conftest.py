@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +14,12 @@ from mvfan.data.vod import VOD_REFERENCE_CALIB
 
 PROJECT = Path(__file__).resolve().parents[1]
 ASTYX_ROOT = PROJECT.parent / "shared" / "datasets" / "astyx_hires2019"
+
+# Kernel plans measured by the tests (train.kernels: auto) go to a folder of this test session, not
+# the user's ~/.cache/mvfan; every process the tests start shares it (the environment is inherited),
+# so runs that are compared with each other use the same plan.
+if "MVFAN_CACHE_DIR" not in os.environ:
+    os.environ["MVFAN_CACHE_DIR"] = tempfile.mkdtemp(prefix="mvfan-test-cache-")
 
 
 @pytest.fixture(scope="session")

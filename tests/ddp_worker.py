@@ -24,7 +24,9 @@ WIDE = ["model.view_channels=16", "model.pfn_channels=16", "model.backbone_filte
 
 def main(data_root: str, out: str, micro: int, wide: bool = False) -> None:
     ctx = setup("cpu")
-    cfg = load_config("vod_mvfan", TINY + (WIDE if wide else []) + ["train.max_steps=3", f"train.micro_batch_size={micro}"])
+    # Kernels fixed (channels_last where wide enough), so that the runs compared use the same ones.
+    cfg = load_config("vod_mvfan", TINY + (WIDE if wide else []) + ["train.max_steps=3", f"train.micro_batch_size={micro}",
+                                                                     "train.kernels=native"])
     run = Path(out) / "run"
     if ctx.is_main:
         prepare_run_dir(run, overwrite=True)

@@ -37,8 +37,15 @@ def test_train_then_evaluate_predict_and_visualize_through_the_cli(vod_sim, tmp_
     args = ["train", "--config", "vod_mvfan", "--data-root", str(vod_sim), "--out", str(run),
             *set_args(TINY + ["train.eval_protocol=vod-devkit-1.0.3"]), "--epochs", "2", "--no-progress"]
     assert main(args) == 0  # 18 // 4 = 4 steps an epoch
-    out = capsys.readouterr().out
+    captured = capsys.readouterr()
+    out = captured.out
     assert "Entire annotated area" in out and f"{run}: 8 of 8 steps" in out
+    # The machine, the precision auto chose and the kernel plan: printed once, in runtime.json and the checkpoints.
+    assert captured.err.count("mvfan train: precision ") == 1 and "kernels: " in captured.err
+    runtime = json.loads((run / "runtime.json").read_text())
+    assert runtime["precision"] in ("fp32", "bf16") and runtime["precision_reason"].startswith("auto: ")
+    assert set(runtime["kernels"]["parts"]) == {"views", "backbone"} and len(runtime["sessions"]) == 1
+    assert runtime["sessions"][0]["machine"]["name"] and runtime["sessions"][0]["started_at_step"] == 0
 
     records = read_metrics(run / "metrics.jsonl")
     train = [r for r in records if r["kind"] == "train"]
@@ -54,6 +61,7 @@ def test_train_then_evaluate_predict_and_visualize_through_the_cli(vod_sim, tmp_
     last = run / "checkpoints" / "last.pt"
     state = load_checkpoint(last)
     assert state["step"] == 8 and state["epoch"] == 2 and state["optimizer"] is not None
+    assert state["runtime"]["precision"] == runtime["precision"] and state["runtime"]["kernels"] == runtime["kernels"]
     assert load_checkpoint(run / "checkpoints" / "best.pt")["best"]["step"] == 8
     # A second `train` into the same folder is refused rather than overwriting the run.
     assert main(args) == 2
@@ -143,6 +151,11 @@ def test_killed_and_interrupted_runs_resume_to_the_uninterrupted_parameters(vod_
         run_mvfan("train", "--resume", str(run), "--no-progress")
         state, model = _params(run)
         assert state["step"] == 16
+        # The resumed process kept the precision and kernel plan the run started with.
+        runtime = json.loads((run / "runtime.json").read_text())
+        assert len(runtime["sessions"]) == 2 and runtime["kernels"]["source"] == "kept from the run's start"
+        assert runtime["kernels"]["parts"] == ref_state["runtime"]["kernels"]["parts"]
+        assert runtime["precision"] == ref_state["runtime"]["precision"]
         for key, value in ref_model.items():
             assert torch.equal(value, model[key]), (how, key)
         ref_opt, opt = ref_state["optimizer"]["state"], state["optimizer"]["state"]
