@@ -14,7 +14,8 @@ machine noise hits both alike:
 ``--profile`` then times the stages of setting A's steps, forward and backward: the view networks,
 the Positional Map, the radar backbone, the BEV backbone, the head, the loss and the optimizer
 (backward times are the spans between the gradients reaching successive stage outputs, so the
-scatter between two stages counts to the later one).
+scatter between two stages counts to the later one). ``--floor`` counts a step's FLOPs (torch's
+FLOP counter) and divides them by the machine's matrix-product peak, measured in the same process.
 
     python benchmarks/bench_train.py --config demo --steps 20
     python benchmarks/bench_train.py --config astyx_pointpillars --compare kernels --batch-size 2 \\
@@ -117,6 +118,8 @@ def main() -> None:
     parser.add_argument("--data-root", default=None, help="a real dataset root (default: simulated frames)")
     parser.add_argument("--split", default="train")
     parser.add_argument("--profile", action="store_true", help="then time the stages of setting A, forward and backward")
+    parser.add_argument("--floor", action="store_true", help="then count setting A's FLOPs per step, measure the matrix-product "
+                        "peak of this machine in its precision, and print the FLOP floor of a step against its median time")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -201,7 +204,34 @@ def main() -> None:
     print(f"  {names[0]} / {names[1]} throughput: {fps[True] / fps[False]:.3f}")
     if args.profile:
         profile(models[True][0], lambda b, c: step(True, b, c), batches, args.steps, batch_size)
+    if args.floor:
+        floor(lambda b: step(True, b), batches[0], precisions[True], statistics.median(times[True]), batch_size)
     torch.use_deterministic_algorithms(False)
+
+
+def floor(run_step, batch, precision: str, step_s: float, batch_size: int) -> None:
+    """FLOPs of one step (torch's FLOP counter: convolutions and matrix products, forward and backward)
+    over the peak of a large matrix product on this machine (torch's GEMM, best of 5, same threads)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        run_step(batch)
+    flops = counter.get_total_flops()
+    dtype = torch.bfloat16 if precision == "bf16" else torch.float32
+    a, b = torch.randn(4096, 4096).to(dtype), torch.randn(4096, 4096).to(dtype)
+    a @ b
+    best = min(_timed(lambda: a @ b) for _ in range(5))
+    peak = 2 * 4096 ** 3 / best
+    floor_s = flops / peak
+    print(f"\nFLOP floor ({precision}): {flops / 1e9:.0f} GFLOP a step ({flops / batch_size / 1e9:.0f} a frame), "
+          f"matrix-product peak {peak / 1e9:.0f} GFLOP/s -> floor {1000 * floor_s:.0f} ms a step; "
+          f"measured {1000 * step_s:.0f} ms = {step_s / floor_s:.2f} x the floor")
+
+
+def _timed(fn) -> float:
+    start = time.perf_counter()
+    fn()
+    return time.perf_counter() - start
 
 
 def profile(model, run_step, batches, steps: int, batch_size: int) -> None:
