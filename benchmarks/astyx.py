@@ -26,7 +26,7 @@ full release (``--train-split train --eval-split val``). Examples (docs/results.
     python benchmarks/astyx.py train --config astyx_mvfan --data-root ../shared/datasets/astyx_hires2019 \\
         --train-split dev_train --eval-split dev_val --seeds 0,1 --out runs/astyx/mvfan
     python benchmarks/astyx.py train --config astyx_pointpillars ... --epochs 2 \\
-        --set train.precision=bf16 --set train.batch_size=4 --threads 1 --out runs/astyx/pointpillars
+        --set train.batch_size=4 --threads 1 --out runs/astyx/pointpillars
     python benchmarks/astyx.py report runs/astyx/pointpillars runs/astyx/pp_mv runs/astyx/pp_fa runs/astyx/mvfan \\
         --markdown runs/astyx/table.md --plot runs/astyx/curves.png
 """
@@ -177,6 +177,8 @@ def train_seed(args: argparse.Namespace, seed: int, env: Dict[str, str]) -> dict
         "train_split": cfg.data.train_split, "eval_split": cfg.data.val_split,
         "switches": [cfg.model.multi_view, cfg.model.positional_map, cfg.model.radar_assisted],
         "schedule": {k: getattr(cfg.train, k) for k in ("epochs", "max_steps", "batch_size", "micro_batch_size", "lr", "precision")},
+        # What the run computed with (precision auto resolved, kernels, the machines of each session): RUN_DIR/runtime.json.
+        "runtime": _runtime(run),
         "steps": int(val_rec[-1]["step"]),
         "train_time_s": float(val_rec[-1]["time_s"]),  # training + in-run validations, over resumes
         "wall_s_this_call": round(wall_train + wall_eval, 1),
@@ -194,6 +196,21 @@ def train_seed(args: argparse.Namespace, seed: int, env: Dict[str, str]) -> dict
     }
     _write_result(result_path, result)
     return result
+
+
+def _precisions(group: Sequence[Dict]) -> str:
+    """The precision the seeds ran in: the resolved one (``auto`` chose it) where runtime.json recorded it."""
+    names = sorted({(r.get("runtime") or {}).get("precision") or r["schedule"]["precision"] for r in group})
+    return " / ".join(names)
+
+
+def _runtime(run: Path) -> Optional[Dict]:
+    """The run's runtime.json (precision, kernel plan, machines), or None for runs older than it."""
+    try:
+        record = json.loads((run / "runtime.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return record if isinstance(record, dict) else None
 
 
 def cmd_train(args: argparse.Namespace) -> None:
@@ -303,7 +320,7 @@ def write_report(outs: Sequence[str], markdown: Optional[Path], plot: Optional[P
                      + (f", capped at {s['max_steps']} steps" if s["max_steps"] else "")
                      + f" ({group[0]['steps']} steps), batch {s['batch_size']}"
                      + (f" in micro-batches of {s['micro_batch_size']}" if s["micro_batch_size"] else "")
-                     + f", peak lr {s['lr']}, {s['precision']}, {' / '.join(sorted({str(r['threads']) for r in group}))} thread(s) per run")
+                     + f", peak lr {s['lr']}, {_precisions(group)}, {' / '.join(sorted({str(r['threads']) for r in group}))} thread(s) per run")
     by_name = {variant_name(g[0]): g for g in groups}
     if "PointPillars" in by_name and "MVFAN" in by_name:
         pp, mv = by_name["PointPillars"], by_name["MVFAN"]

@@ -212,8 +212,14 @@ def main() -> None:
 def floor(run_step, batch, precision: str, step_s: float, batch_size: int) -> None:
     """FLOPs of one step (torch's FLOP counter: convolutions and matrix products, forward and backward)
     over the peak of a large matrix product on this machine (torch's GEMM, best of 5, same threads)."""
-    from torch.utils.flop_counter import FlopCounterMode
+    from torch.utils.flop_counter import FlopCounterMode, register_flop_formula
 
+    try:  # the GEMM weight gradients accumulate with in-place addmm_, which the counter does not know
+        @register_flop_formula(torch.ops.aten.addmm_)
+        def _addmm_(self_shape, a_shape, b_shape, *args, out_shape=None, **kwargs) -> int:
+            return 2 * a_shape[0] * a_shape[1] * b_shape[1]
+    except RuntimeError:  # registered already
+        pass
     with FlopCounterMode(display=False) as counter:
         run_step(batch)
     flops = counter.get_total_flops()

@@ -10,8 +10,10 @@ Blocks above 32 MB would still be mmapped, and while training nearly every activ
 64-channel map of two Astyx frames is 40 MB): a fresh 40 MB block costs about 10 ms of page faults,
 more than the operation that fills it (ReLU: 2 ms). So mmap is turned off for the main heap as well
 (``M_MMAP_MAX`` 0; glibc still maps memory where the heap cannot grow, and for other threads'
-arenas). After its peak the process keeps what it freed below the top of the heap; the peak itself
-grows by a few percent (benchmarks/RESULTS.md).
+arenas). That made bf16 training steps 1.16x faster and raised their peak memory by 10% (PointPillars,
+1.4 -> 1.56 GB at batch 2) to 22% (MVFAN, 2.9 -> 3.5 GB): the heap keeps blocks that a later, larger
+request cannot reuse (benchmarks/RESULTS.md). After its peak the process keeps what it freed below
+the top of the heap.
 
 ``mvfan`` applies it to the commands that run models (train, predict, evaluate, visualize, demo,
 bench); library users can call :func:`retain_freed_memory` themselves. Set ``MVFAN_MALLOC=default``
