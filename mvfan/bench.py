@@ -277,6 +277,14 @@ class _WorkerProcess:
         self.job = job
         self.name = f"{job['input']} / {job['model']} / {job['precision']}"
         self.errors = open(log_dir / f"worker_{len(list(log_dir.iterdir()))}.log", "w+")
+        if not job["reference"]:
+            # The layout probe (mvfan.engine.kernels) of a machine's first run goes into the cache in a
+            # process of its own, so that the worker's peak memory is the inference's alone.
+            planned = subprocess.run([sys.executable, "-m", "mvfan.bench", "--plan", json.dumps(job)], stdout=subprocess.DEVNULL,
+                                     stderr=self.errors, env=dict(os.environ))
+            if planned.returncode != 0:
+                self.proc = None
+                self._fail()
         self.proc = subprocess.Popen([sys.executable, "-m", "mvfan.bench", json.dumps(job)], stdin=subprocess.PIPE,
                                      stdout=subprocess.PIPE, stderr=self.errors, text=True, env=dict(os.environ))
         self._reply()  # {"ready": true} once built and warmed up
@@ -285,10 +293,13 @@ class _WorkerProcess:
         line = self.proc.stdout.readline()
         if not line:
             self.proc.wait()
-            self.errors.seek(0)
-            tail = self.errors.read().strip().splitlines()[-5:]
-            raise MvfanError(f"bench: the worker for {self.name} failed:\n  " + "\n  ".join(tail))
+            self._fail()
         return json.loads(line)
+
+    def _fail(self) -> None:
+        self.errors.seek(0)
+        tail = self.errors.read().strip().splitlines()[-5:]
+        raise MvfanError(f"bench: the worker for {self.name} failed:\n  " + "\n  ".join(tail))
 
     def ask(self, command: str) -> Dict[str, Any]:
         self.proc.stdin.write(command + "\n")
@@ -296,7 +307,7 @@ class _WorkerProcess:
         return self._reply()
 
     def close(self) -> None:
-        if self.proc.poll() is None:
+        if self.proc is not None and self.proc.poll() is None:
             self.proc.kill()
             self.proc.wait()
         self.errors.close()
@@ -467,8 +478,12 @@ def format_results(results: Dict[str, Any]) -> str:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    """Worker entry point: ``python -m mvfan.bench JOB_JSON`` (driven over stdin / stdout, see :func:`serve`)."""
+    """Worker entry point: ``python -m mvfan.bench JOB_JSON`` (driven over stdin / stdout, see :func:`serve`);
+    ``--plan JOB_JSON`` only builds the inference model (its kernel probe fills the cache)."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[0] == "--plan":  # build the inference model only: its layout probe fills the cache
+        _Worker(dict(json.loads(argv[1]), warmup=0))
+        return 0
     serve(json.loads(argv[0]))
     return 0
 

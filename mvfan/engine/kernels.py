@@ -11,8 +11,9 @@ choice is made per network part and per machine:
 * candidates on the CPU: channels_last with torch's kernels (``native``), channels_last with GEMM
   weight gradients (``gemm``, training only) and the default layout (``contiguous``); parts
   narrower than 16 channels stay in the default layout (multiview.py says why);
-* ``auto`` times every candidate on the part itself (its real widths, the canvas cropped to at most
-  :data:`PROBE_PIXELS`, forward and backward while training, alternating candidates, median of
+* ``auto`` times every candidate on the part itself, as the model runs it (its real widths, on the
+  pillar canvas of a synthetic radar frame on its grid, coarsened to at most :data:`PROBE_PIXELS`
+  pixels; forward and backward while training; alternating candidates, median of
   :data:`PROBE_ROUNDS`), once per machine: the result is cached in ``kernels.json`` under
   ``$MVFAN_CACHE_DIR`` (default ``$XDG_CACHE_HOME/mvfan``, ``~/.cache/mvfan``), keyed by CPU,
   instruction-set limits, threads, torch version, precision and the part's shape;
@@ -25,6 +26,7 @@ A training run records its plan in the run folder and the checkpoint and keeps i
 from __future__ import annotations
 
 import copy
+import dataclasses
 import hashlib
 import json
 import os
@@ -42,7 +44,8 @@ from mvfan.engine.precision import autocast
 from mvfan.errors import MvfanError
 from mvfan.model.anchor_head import AnchorHead
 from mvfan.ops.conv import MIN_CHANNELS_LAST_CPU, WEIGHT_GRADS, Conv2d, ConvTranspose2d
-from mvfan.ops.pillarize import canvas_axes
+from mvfan.ops.pillar_conv import PillarCanvas
+from mvfan.ops.pillarize import Pillars, canvas_axes, pillarize
 from mvfan.sim.files import write_atomic
 
 __all__ = ["KERNEL_SETTINGS", "PARTS", "KernelPlan", "PartPlan", "apply_plan", "cache_path", "choose_plan"]
@@ -50,7 +53,9 @@ __all__ = ["KERNEL_SETTINGS", "PARTS", "KernelPlan", "PartPlan", "apply_plan", "
 KERNEL_SETTINGS = ("auto", "native", "gemm", "contiguous")
 PARTS = ("views", "backbone")
 # The probe runs every network at batch 1 on its whole canvas (up to this many pixels): on a
-# crop of 128 x 128 the layouts' fixed costs hid a 5x difference of the full-size convolutions.
+# crop of 128 x 128 the layouts' fixed costs hid a 5x difference of the full-size convolutions,
+# and on dense random canvases (without the pillar convolution, the crops and the gathers of the
+# real path) it picked layouts that were 1.1-2x slower in real steps and frames.
 PROBE_PIXELS = 160_000
 PROBE_ROUNDS = 2
 # Candidates whose first (warm-up) run took this many times the fastest one's are not timed further.
@@ -163,48 +168,55 @@ def _fixed(setting: str, narrow: bool, device: torch.device) -> PartPlan:
     return PartPlan(cl, "gemm" if setting == "gemm" else "native")
 
 
-def _canvas_hw(grid, cap: int) -> Tuple[int, int]:
+def _probe_grid(grid, cap: int):
+    """``grid`` with its canvas axes' cells doubled (the longer side first) until the canvas has at most ``cap`` pixels."""
     rows, cols = canvas_axes(grid)
-    h, w = grid.shape[rows], grid.shape[cols]
-    while h * w > cap:  # keep the aspect; halve the longer side
-        if h >= w:
-            h = max(1, h // 2)
-        else:
-            w = max(1, w // 2)
-    return h, w
+    cell = list(grid.cell_size)
+    probe = grid
+    while probe.shape[rows] * probe.shape[cols] > cap:
+        axis = rows if probe.shape[rows] >= probe.shape[cols] else cols
+        cell[axis] *= 2
+        probe = dataclasses.replace(grid, cell_size=tuple(cell))
+    return probe
 
 
-def _probe_inputs(model: nn.Module, part: str, device: torch.device, cap: int) -> List[Tuple[nn.Module, Tuple[int, ...], Optional[Tuple[int, ...]]]]:
-    """(module, canvas shape, radar-map shape) of every network of a part, batch 1, cropped."""
+def _probe_inputs(model: nn.Module, part: str, device: torch.device, cap: int) -> List[Tuple[Pillars, int, int]]:
+    """What each network of a part reads, as the model feeds it: the pillars of a synthetic radar
+    frame (about one pixel in 300 occupied, as on Astyx; at most 1000, batch 1) on the network's grid
+    (cropped to ``cap`` pixels), and its canvas and radar-map widths."""
     if part == "views":
-        out = []
-        for view in (model.bev_view, model.cyl_view):
-            if view is not None and view.resnet is not None:
-                h, w = _canvas_hw(view.grid, cap)
-                out.append((view.resnet, (1, view.resnet.stage_widths[0], h, w), None))
-        return out
-    h, w = _canvas_hw(model.bev_grid, cap)
-    extra = (1, model.backbone.extra_channels, h, w) if model.backbone.extra_channels else None
-    return [(model.backbone, (1, model.backbone.in_channels, h, w), extra)]
+        nets = [(v.grid, v.resnet.stage_widths[0], 0) for v in (model.bev_view, model.cyl_view) if v is not None and v.resnet is not None]
+    else:
+        nets = [(model.bev_grid, model.backbone.in_channels, model.backbone.extra_channels)]
+    out = []
+    for seed, (grid, channels, extra) in enumerate(nets):
+        grid = _probe_grid(grid, cap)
+        rows, cols = canvas_axes(grid)
+        n = min(1000, max(16, grid.shape[rows] * grid.shape[cols] // 300))
+        gen = torch.Generator(device="cpu").manual_seed(seed)
+        lower, upper = torch.tensor(grid.lower), torch.tensor(grid.upper)
+        coords = lower + torch.rand(n, 3, generator=gen) * (upper - lower) * 0.999  # (n, 3) along the grid's axes
+        out.append((pillarize(coords.to(device), torch.tensor([0, n], device=device), grid), channels, extra))
+    return out
 
 
-def _inputs(inputs, device: torch.device, channels_last: bool, training: bool) -> List[Tuple[Tensor, Optional[Tensor]]]:
-    fmt = torch.channels_last if channels_last else torch.contiguous_format
+def _inputs(inputs, device: torch.device, channels_last: bool, training: bool) -> List[Tuple[PillarCanvas, Optional[PillarCanvas]]]:
     gen = torch.Generator(device="cpu").manual_seed(0)
+    out = []
+    for pillars, channels, extra in inputs:
+        values = torch.randn(pillars.num_pillars, channels, generator=gen).to(device).requires_grad_(training)
+        radar = PillarCanvas(torch.randn(pillars.num_pillars, extra, generator=gen).to(device), pillars, channels_last) if extra else None
+        out.append((PillarCanvas(values, pillars, channels_last), radar))
+    return out
 
-    def rand(shape):
-        return torch.randn(shape, generator=gen).to(device).contiguous(memory_format=fmt)
 
-    return [(rand(shape).requires_grad_(training), None if extra is None else rand(extra)) for _, shape, extra in inputs]
-
-
-def _run_part(part: str, modules: List[nn.Module], inputs: List[Tuple[Tensor, Optional[Tensor]]], precision: str,
+def _run_part(part: str, modules: List[nn.Module], inputs: List[Tuple[PillarCanvas, Optional[PillarCanvas]]], precision: str,
               device: torch.device, training: bool, grads: Dict[int, List[Tensor]]) -> None:
-    """One forward (and backward) of a part's copy."""
+    """One forward (and backward) of a part's copy, on pillar canvases as the model runs it."""
     for i, (canvas, radar) in enumerate(inputs):
         with torch.set_grad_enabled(training), autocast(precision, device):
             if part == "views":
-                outs = modules[i].stage_maps(canvas)
+                outs = [modules[i].at_pillars(canvas, canvas.pillars)]  # (P, C): the stages, upsampled at the pillars
             else:
                 head = modules[-1](modules[0](canvas, radar, concat=False))
                 outs = [head.cls_logits, head.box_deltas, head.dir_logits]
@@ -219,7 +231,7 @@ def _measure(model: nn.Module, part: str, candidates: Dict[str, PartPlan], preci
              training: bool, cap: int, rounds: int) -> Tuple[Dict[str, float], Dict[str, float]]:
     """(median ms of each candidate timed, warm-up ms of every candidate); candidates far slower
     than the fastest in the warm-up are not timed further."""
-    shapes = _probe_inputs(model, part, device, cap)
+    shapes = _probe_inputs(model, part, device, cap)  # the same synthetic pillars for every candidate
     copies: Dict[str, List[nn.Module]] = {}
     inputs: Dict[str, List[Tuple[Tensor, Optional[Tensor]]]] = {}
     for name, plan in candidates.items():
@@ -253,7 +265,8 @@ def cache_path() -> Path:
 
 def _cache_key(model: nn.Module, part: str, precision: str, device: torch.device, training: bool, cap: int) -> str:
     info = describe(device)
-    shapes = [(repr(m), s, e) for m, s, e in _probe_inputs(model, part, device, cap)]
+    grids = [(v.grid, v.resnet.stage_widths) for v in (model.bev_view, model.cyl_view) if v is not None and v.resnet is not None]
+    shapes = [repr(m) for m in _part_modules(model)[part]] + [repr(g) for g in (grids if part == "views" else [model.bev_grid])]
     env = ",".join(f"{k}={os.environ.get(k, '')}" for k in ISA_ENV)
     text = f"{info.name}|{info.isa}|{env}|{info.threads}|{info.torch}|{precision}|{'train' if training else 'infer'}|{part}|{shapes}"
     return hashlib.sha1(text.encode()).hexdigest()
