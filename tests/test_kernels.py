@@ -74,6 +74,20 @@ def test_auto_picks_the_fastest_measured_candidate_and_caches_it(tmp_path, monke
     assert all(not p.weight_grad == "gemm" for p in inference.parts.values())  # no GEMM candidate without a backward
 
 
+def test_the_default_layout_of_a_wide_part_needs_a_clear_margin(tmp_path, monkeypatch):
+    monkeypatch.setenv("MVFAN_CACHE_DIR", str(tmp_path))
+    times = {}
+    monkeypatch.setattr(kernels, "_measure", lambda *a: (dict(times), dict(times)))
+    times.update({"channels_last": 30.0, "channels_last+gemm": 11.0, "contiguous": 10.0})  # 10% faster: not enough
+    assert choose_plan(_model(16), CPU, "fp32", "auto", use_cache=False).parts["backbone"] == PartPlan(True, "gemm")
+    times.update({"channels_last+gemm": 13.0})  # 30% faster: taken
+    assert choose_plan(_model(16), CPU, "fp32", "auto", use_cache=False).parts["backbone"] == PartPlan(False)
+    # A narrow part has only default-layout candidates: the fastest of them.
+    times.clear()
+    times.update({"contiguous": 10.0, "contiguous+gemm": 9.0})
+    assert choose_plan(_model(8), CPU, "fp32", "auto", use_cache=False).parts["backbone"] == PartPlan(False, "gemm")
+
+
 def test_the_real_probe_runs_and_its_plan_applies(tmp_path, monkeypatch):
     monkeypatch.setenv("MVFAN_CACHE_DIR", str(tmp_path))
     model = _model(16)

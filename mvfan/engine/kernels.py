@@ -14,7 +14,8 @@ choice is made per network part and per machine:
 * ``auto`` times every candidate on the part itself, as the model runs it (its real widths, on the
   pillar canvas of a synthetic radar frame on its grid, coarsened to at most :data:`PROBE_PIXELS`
   pixels; forward and backward while training; alternating candidates, median of
-  :data:`PROBE_ROUNDS`), once per machine: the result is cached in ``kernels.json`` under
+  :data:`PROBE_ROUNDS`; the default layout only where it is faster by :data:`CONTIGUOUS_MARGIN`),
+  once per machine: the result is cached in ``kernels.json`` under
   ``$MVFAN_CACHE_DIR`` (default ``$XDG_CACHE_HOME/mvfan``, ``~/.cache/mvfan``), keyed by CPU,
   instruction-set limits, threads, torch version, precision and the part's shape;
 * on GPUs ``auto`` is channels_last with the library's kernels (cuDNN), without a probe.
@@ -52,14 +53,23 @@ __all__ = ["KERNEL_SETTINGS", "PARTS", "KernelPlan", "PartPlan", "apply_plan", "
 
 KERNEL_SETTINGS = ("auto", "native", "gemm", "contiguous")
 PARTS = ("views", "backbone")
-# The probe runs every network at batch 1 on its whole canvas (up to this many pixels): on a
-# crop of 128 x 128 the layouts' fixed costs hid a 5x difference of the full-size convolutions,
-# and on dense random canvases (without the pillar convolution, the crops and the gathers of the
-# real path) it picked layouts that were 1.1-2x slower in real steps and frames.
-PROBE_PIXELS = 160_000
+# The probe runs every network at batch 1 on its whole canvas (up to this many pixels, which covers
+# the Astyx BEV canvas of 624 x 496): on a crop of 128 x 128 the layouts' fixed costs hid a 5x
+# difference of the full-size convolutions; on half the Astyx canvas the AVX2 probe of MVFAN's
+# backbone put the default layout within the noise of channels_last + GEMM and chose it in one of
+# four runs, though its steps were 1.15x slower; and on dense random canvases (without the pillar
+# convolution, the crops and the gathers of the real path) it picked layouts that were 1.1-2x
+# slower in real steps and frames.
+PROBE_PIXELS = 320_000
 PROBE_ROUNDS = 2
 # Candidates whose first (warm-up) run took this many times the fastest one's are not timed further.
 PRUNE_FACTOR = 3.0
+# A part of 16 channels or more runs in the default layout only if the probe finds it this much
+# faster than the fastest channels_last candidate: the probe (batch 1) sees too little of that
+# layout's cost in training. Under AVX2 in fp32 it put the default layout within 1% of
+# channels_last + GEMM for PointPillars' backbone and 6% ahead for MVFAN's (one probe in four),
+# where real steps of batch 2 were 1.39x and 1.14-1.24x slower with it (benchmarks/RESULTS.md).
+CONTIGUOUS_MARGIN = 1.25
 
 
 @dataclass(frozen=True)
@@ -257,6 +267,17 @@ def _measure(model: nn.Module, part: str, candidates: Dict[str, PartPlan], preci
     return {name: 1000.0 * statistics.median(v) for name, v in times.items()}, {n: 1000.0 * first[n] for n in candidates}
 
 
+def _best(ms: Mapping[str, float], candidates: Mapping[str, PartPlan]) -> str:
+    """The fastest candidate, the default layout of a wide part only by :data:`CONTIGUOUS_MARGIN`."""
+    best = min(ms, key=ms.get)
+    cl = [k for k in ms if candidates[k].channels_last]
+    if not candidates[best].channels_last and cl:
+        fastest_cl = min(cl, key=ms.get)
+        if ms[fastest_cl] <= CONTIGUOUS_MARGIN * ms[best]:
+            return fastest_cl
+    return best
+
+
 def cache_path() -> Path:
     """Where measured plans are kept: ``$MVFAN_CACHE_DIR/kernels.json`` (default ``$XDG_CACHE_HOME/mvfan``, ``~/.cache/mvfan``)."""
     base = os.environ.get("MVFAN_CACHE_DIR") or os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "mvfan")
@@ -326,7 +347,7 @@ def choose_plan(model: nn.Module, device: torch.device, precision: str, setting:
             log(f"measuring the kernels of the {part} ({', '.join(candidates)}; {precision}, "
                 f"{'training' if training else 'inference'})")
         ms, warm = _measure(model, part, candidates, precision, device, training, cap, rounds)
-        best = min(ms, key=ms.get)
+        best = _best(ms, candidates)
         timings[part] = {k: round(ms[k], 2) if k in ms else f"> {round(warm[k] / PRUNE_FACTOR, 2)} (warm-up {round(warm[k], 2)})"
                          for k in candidates}
         chosen[part] = candidates[best]
