@@ -299,6 +299,7 @@ class _WorkerProcess:
     def _fail(self) -> None:
         self.errors.seek(0)
         tail = self.errors.read().strip().splitlines()[-5:]
+        self.errors.close()
         raise MvfanError(f"bench: the worker for {self.name} failed:\n  " + "\n  ".join(tail))
 
     def ask(self, command: str) -> Dict[str, Any]:
@@ -387,7 +388,7 @@ def resolve_precisions(names: Sequence[str], device: str) -> Dict[str, str]:
 
     out: Dict[str, str] = {}
     for name in names:
-        precision, why = resolve_precision(name, torch.device(device), what="--precisions", warn=False)
+        precision, why = resolve_precision(name, torch.device(device), what="--precisions")
         out.setdefault(precision, why)
     return out
 

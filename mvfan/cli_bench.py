@@ -41,7 +41,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scaling", action="store_true", help="latency and peak memory against points per frame (Astyx-like frames)")
     p.add_argument("--points", default=",".join(str(n) for n in SCALING_POINTS),
                    help="points per frame for --scaling (default 250,1000,2000,5000,10000)")
-    p.add_argument("--json", action="store_true", help="print the figures as one JSON object {INPUT: {MODEL: {PRECISION: {...}}}}")
+    p.add_argument("--json", action="store_true", help="print the figures as one JSON object {\"machine\": {...}, INPUT: {MODEL: {PRECISION: {...}}}}")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(run=run)
 

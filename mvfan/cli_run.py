@@ -204,7 +204,7 @@ def run_visualize(args: argparse.Namespace) -> int:
 def add_demo(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="simulate a small VoD dataset, train MVFAN on it, evaluate and draw it (minutes, on a CPU)",
                        description="The whole pipeline in one command (what `make demo` runs): simulate a VoD-format "
-                       "dataset, train the `demo` config (MVFAN at reduced size, bf16 on the CPU), evaluate it with the "
+                       "dataset, train the `demo` config (MVFAN at reduced size; bf16 where the CPU computes it natively, else fp32), evaluate it with the "
                        "VoD protocol, print the table, and write figures and a markdown report to --out.")
     p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo); its data/, run/, detections/ "
                    "and figures/ are replaced, other files are left alone")

@@ -19,6 +19,7 @@ from mvfan.engine.precision import resolve_precision
 from mvfan.errors import MvfanError
 from mvfan.model import build_model
 from mvfan.ops.conv import Conv2d, ConvTranspose2d
+from mvfan.structures import GridSpec
 
 CPU = torch.device("cpu")
 AVX2 = {"ATEN_CPU_CAPABILITY": "avx2", "ONEDNN_MAX_CPU_ISA": "AVX2", "MKL_ENABLE_INSTRUCTIONS": "AVX2"}
@@ -88,6 +89,26 @@ def test_the_default_layout_of_a_wide_part_needs_a_clear_margin(tmp_path, monkey
     assert choose_plan(_model(8), CPU, "fp32", "auto", use_cache=False).parts["backbone"] == PartPlan(False, "gemm")
 
 
+def test_a_malformed_cache_record_is_measured_again(tmp_path, monkeypatch):
+    monkeypatch.setenv("MVFAN_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(kernels, "_measure", lambda *a: ({"channels_last": 1.0, "channels_last+gemm": 2.0}, {"channels_last": 1.0, "channels_last+gemm": 2.0, "contiguous": 9.0}))
+    model = _model(16)
+    keys = [kernels._cache_key(model, part, "fp32", CPU, True, kernels.PROBE_PIXELS) for part in ("views", "backbone")]
+    (tmp_path / "kernels.json").write_text(json.dumps({keys[0]: {"choice": ["channels_last"]}, keys[1]: {"choice": "contiguous", "timings_ms": 3}}))
+    plan = choose_plan(model, CPU, "fp32", "auto")
+    assert plan.source == "measured" and all(p == PartPlan(True) for p in plan.parts.values())
+    (tmp_path / "kernels.json").write_text("[1, 2")  # not JSON at all
+    assert choose_plan(model, CPU, "fp32", "auto").source == "measured"
+
+
+def test_the_probe_canvas_is_coarsened_to_the_cap_for_any_grid():
+    grid = GridSpec((0.0, -31.25, -3.0), (62.5, 31.25, 2.0), (0.1, 0.1, 5.0))  # 625 x 625: odd cell counts
+    probe = kernels._probe_grid(grid, 100_000)
+    assert probe.shape[0] * probe.shape[1] <= 100_000 and probe.shape[2] == grid.shape[2]
+    assert all(u >= g for u, g in zip(probe.upper, grid.upper)) and probe.lower == grid.lower  # covers the grid
+    assert kernels._probe_grid(grid, 10 ** 6) is grid
+
+
 def test_the_real_probe_runs_and_its_plan_applies(tmp_path, monkeypatch):
     monkeypatch.setenv("MVFAN_CACHE_DIR", str(tmp_path))
     model = _model(16)
@@ -111,9 +132,15 @@ def test_plan_records_round_trip_and_bad_records_are_refused():
         KernelPlan.from_dict({"source": "x"})
 
 
-def test_explicit_precisions_are_kept_and_bad_ones_refused():
+def test_explicit_precisions_are_kept_and_bad_ones_refused(monkeypatch, capsys):
     assert resolve_precision("fp32", CPU) == ("fp32", "set explicitly")
     assert resolve_precision("auto", CPU)[0] == ("bf16" if describe(CPU).native_bf16 else "fp32")
+    for native, expected in ((True, "bf16"), (False, "fp32")):
+        monkeypatch.setattr("mvfan.engine.precision.native_bf16", lambda device, n=native: n)
+        assert resolve_precision("auto", CPU) == (expected, f"auto: {'native' if native else 'no native'} bf16 on this CPU")
+        capsys.readouterr()
+        assert resolve_precision("bf16", CPU) == ("bf16", "set explicitly")
+        assert ("warning" in capsys.readouterr().err) is not native  # emulated bf16 is named, once
     with pytest.raises(MvfanError, match="train.precision: expected one of auto, fp32, bf16, fp16"):
         resolve_precision("fp8", CPU, what="train.precision")
 

@@ -203,7 +203,8 @@ def test_assign_with_the_anchor_layout_equals_scoring_every_anchor():
         for field in ("cls_target", "positive", "matched_gt", "matched_boxes"):
             assert torch.equal(getattr(fast, field), getattr(full, field)), (trial, field)
     # A threshold of 0 makes IoU 0 a match: then every anchor is scored, and the layout changes nothing either.
-    zero = dict(kw, unmatched_thresholds=(0.0, 0.35))
+    batch = make_batch([[[4.0, 0.0, -1.0, *CAR, 0.3], [9.0, 3.0, -1.0, *PED, 1.0]], []], [[0, 1], []])
+    zero = dict(kw, batch=batch, unmatched_thresholds=(0.0, 0.35))
     assert torch.equal(assign_batch(**zero, layout=layout).cls_target, assign_batch(**zero).cls_target)
 
 

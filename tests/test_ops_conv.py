@@ -4,7 +4,9 @@ compute what torch's kernels compute.
 Float32 comparisons use the error bound of a sum of products: a float32 dot product of length K is
 within gamma_K * sum_i |a_i b_i| of the exact value (gamma_K = K u / (1 - K u), u = 2^-24) in any
 summation order, so a result is checked against the float64 one with that bound, computed from the
-absolute values. float64 runs must agree to float64 rounding.
+absolute values. float64 runs must agree to float64 rounding: two float64 sums of the same K terms
+differ by at most 2 gamma_K(2^-53) * sum_i |a_i b_i|; where K <= 45 and the terms are O(1) (the
+pillar convolution and head tests) that is below 2e-13, so 1e-12 is used there.
 """
 
 from __future__ import annotations
@@ -19,10 +21,18 @@ from mvfan.ops.pillarize import pillarize, scatter_to_canvas
 from mvfan.structures import GridSpec
 
 U32 = 2.0 ** -24
+U16 = 2.0 ** -8  # bf16 unit roundoff (8 significand bits): rounding to nearest moves a value by at most U16 of it
 
 
-def _gamma(k: int) -> float:
-    return k * U32 / (1 - k * U32)
+def _gamma(k: int, u: float = U32) -> float:
+    return k * u / (1 - k * u)
+
+
+def _bf16_bound(exact, absolute, k: int):
+    """Bound on a float32 sum of K exact products of bf16 values, rounded once to bf16: the sum is within
+    gamma_K * sum |a_i b_i| of the exact value s, and rounding adds at most U16 * (|s| + that)."""
+    err32 = _gamma(k) * absolute
+    return U16 * (exact.abs() + err32) + err32
 
 
 def _conv_wgrad64(x, g, shape, stride, padding):
@@ -54,10 +64,10 @@ def test_conv_weight_grad_within_the_float32_bound_and_exact_in_float64(case, ch
     exact = _conv_wgrad64(x, grad, shape, s, p)
     ours = conv2d_weight_grad(x, grad, shape, s, p)
     assert ours.shape == shape and ours.dtype == torch.float32
-    bound = _gamma(2 * ho * wo) * _conv_wgrad64(x.abs(), grad.abs(), shape, s, p)
-    assert bool(((ours.double() - exact).abs() <= bound).all())
+    absolute = _conv_wgrad64(x.abs(), grad.abs(), shape, s, p)
+    assert bool(((ours.double() - exact).abs() <= _gamma(2 * ho * wo) * absolute).all())
     ours64 = conv2d_weight_grad(x.double(), grad.double(), shape, s, p)
-    torch.testing.assert_close(ours64, exact, rtol=1e-12, atol=1e-12)
+    assert bool(((ours64 - exact).abs() <= 2 * _gamma(2 * ho * wo, 2.0 ** -53) * absolute).all())
 
 
 def test_conv_transpose_weight_grad_within_the_float32_bound():
@@ -117,18 +127,40 @@ def test_gemm_weight_grad_under_bf16_autocast():
     torch.manual_seed(0)
     m = Conv2d(16, 16, kernel_size=3, padding=1, bias=False).to(memory_format=torch.channels_last)
     x = torch.randn(2, 16, 20, 14).contiguous(memory_format=torch.channels_last)
-    out = {}
-    for mode in ("native", "gemm"):
-        m.weight_grad = mode
-        m.zero_grad()
-        with torch.autocast("cpu", dtype=torch.bfloat16):
-            y = m(x)
-        assert y.dtype == torch.bfloat16
-        y.float().square().sum().backward()
-        assert m.weight.grad.dtype == torch.float32
-        out[mode] = m.weight.grad.clone()
-    # bf16 results are rounded once to 8 bits: the two differ by at most a few bf16 units of the largest value.
-    assert float((out["gemm"] - out["native"]).abs().max()) <= 4 * 2.0 ** -8 * float(out["native"].abs().max())
+    m.weight_grad = "gemm"
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        y = m(x)
+    assert y.dtype == torch.bfloat16
+    y.float().square().sum().backward()
+    assert m.weight.grad.dtype == torch.float32
+    # The output gradient 2y is exact in bf16, and x is rounded to bf16 as autocast does: the weight
+    # gradient is a sum of K = 2 * 20 * 14 exact products in float32, rounded once to bf16.
+    xb, g = x.bfloat16().double(), 2 * y.double()
+    exact = _conv_wgrad64(xb, g, m.weight.shape, 1, 1)
+    bound = _bf16_bound(exact, _conv_wgrad64(xb.abs(), g.abs(), m.weight.shape, 1, 1), 2 * 20 * 14)
+    assert bool(((m.weight.grad.double() - exact).abs() <= bound).all())
+    assert m.weight.grad.stride() == m.weight.stride()  # in the weight's layout
+
+
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_gemm_weight_gradients_come_in_the_weights_layout(channels_last):
+    fmt = torch.channels_last if channels_last else torch.contiguous_format
+    for m in (Conv2d(4, 6, kernel_size=3, padding=1, bias=True), ConvTranspose2d(4, 6, kernel_size=2, stride=2, bias=True)):
+        m = m.double().to(memory_format=fmt)
+        m.weight_grad = "gemm"
+        x = torch.randn(2, 4, 7, 5, dtype=torch.float64).contiguous(memory_format=fmt)
+        y = m(x)
+        y.square().sum().backward()
+        assert m.weight.grad.stride() == m.weight.stride() and m.bias.grad.dtype == torch.float64
+        ref = (torch.nn.Conv2d if isinstance(m, Conv2d) else torch.nn.ConvTranspose2d)(4, 6, m.kernel_size, m.stride, m.padding).double()
+        ref.load_state_dict(m.state_dict())
+        ref(x).square().sum().backward()
+        # Each weight gradient sums at most x.numel() products of distinct x values with |g| <= max |2y|,
+        # each bias gradient the output gradients: two float64 orders differ by 2 gamma_K of that.
+        g = 2 * y.detach().abs()
+        tol_w = 2 * _gamma(x.numel(), 2.0 ** -53) * float(g.max() * x.abs().sum())
+        assert float((m.weight.grad - ref.weight.grad).abs().max()) <= tol_w
+        assert float((m.bias.grad - ref.bias.grad).abs().max()) <= 2 * _gamma(g[:, 0].numel(), 2.0 ** -53) * float(g.sum())
 
 
 def test_grouped_and_dilated_convs_keep_torch_backward():
@@ -194,7 +226,9 @@ def test_conv_from_pillars_under_bf16_autocast_rounds_like_the_conv():
         out = conv2d_from_pillars(PillarCanvas(values, pillars, True), weight, None, 1, 1)
         ref = F.conv2d(scatter_to_canvas(values, pillars, True), weight, None, 1, 1)
     assert out.dtype == ref.dtype == torch.bfloat16
-    # Both multiply the bf16-rounded inputs exactly and sum in float32, then round once to bf16:
-    # they differ by at most one bf16 unit (2^-8 relative) after the sums' float32 errors.
-    exact = F.conv2d(scatter_to_canvas(values.bfloat16().double(), pillars, True), weight.bfloat16().double(), None, 1, 1)
-    assert float((out.double() - exact).abs().max()) <= 2.0 ** -8 * float(exact.abs().max()) + 1e-3
+    # Products of the bf16-rounded inputs, exact in float32, summed in float32 (K = 8 * 9 terms) and
+    # rounded once to bf16, as the convolution does: within the bound at every pixel.
+    vb, wb = values.bfloat16().double(), weight.bfloat16().double()
+    exact = F.conv2d(scatter_to_canvas(vb, pillars, True), wb, None, 1, 1)
+    absolute = F.conv2d(scatter_to_canvas(vb.abs(), pillars, True), wb.abs(), None, 1, 1)
+    assert bool(((out.double() - exact).abs() <= _bf16_bound(exact, absolute, 8 * 9)).all())

@@ -181,19 +181,20 @@ def _fixed(setting: str, narrow: bool, device: torch.device) -> PartPlan:
 def _probe_grid(grid, cap: int):
     """``grid`` with its canvas axes' cells doubled (the longer side first) until the canvas has at most ``cap`` pixels."""
     rows, cols = canvas_axes(grid)
-    cell = list(grid.cell_size)
     probe = grid
     while probe.shape[rows] * probe.shape[cols] > cap:
         axis = rows if probe.shape[rows] >= probe.shape[cols] else cols
-        cell[axis] *= 2
-        probe = dataclasses.replace(grid, cell_size=tuple(cell))
+        cell, upper = list(probe.cell_size), list(probe.upper)
+        cell[axis] *= 2  # an odd number of cells: the range grows by half a coarse cell
+        upper[axis] = probe.lower[axis] + -(-probe.shape[axis] // 2) * cell[axis]
+        probe = dataclasses.replace(probe, cell_size=tuple(cell), upper=tuple(upper))
     return probe
 
 
 def _probe_inputs(model: nn.Module, part: str, device: torch.device, cap: int) -> List[Tuple[Pillars, int, int]]:
     """What each network of a part reads, as the model feeds it: the pillars of a synthetic radar
     frame (about one pixel in 300 occupied, as on Astyx; at most 1000, batch 1) on the network's grid
-    (cropped to ``cap`` pixels), and its canvas and radar-map widths."""
+    (coarsened to at most ``cap`` pixels), and its canvas and radar-map widths."""
     if part == "views":
         nets = [(v.grid, v.resnet.stage_widths[0], 0) for v in (model.bev_view, model.cyl_view) if v is not None and v.resnet is not None]
     else:
@@ -289,7 +290,7 @@ def _cache_key(model: nn.Module, part: str, precision: str, device: torch.device
     grids = [(v.grid, v.resnet.stage_widths) for v in (model.bev_view, model.cyl_view) if v is not None and v.resnet is not None]
     shapes = [repr(m) for m in _part_modules(model)[part]] + [repr(g) for g in (grids if part == "views" else [model.bev_grid])]
     env = ",".join(f"{k}={os.environ.get(k, '')}" for k in ISA_ENV)
-    text = f"{info.name}|{info.isa}|{env}|{info.threads}|{info.torch}|{precision}|{'train' if training else 'infer'}|{part}|{shapes}"
+    text = f"{info.name}|{info.isa}|{env}|{info.threads}|{info.torch}|{precision}|{'train' if training else 'infer'}|{part}|{shapes}|{cap}"
     return hashlib.sha1(text.encode()).hexdigest()
 
 
@@ -338,8 +339,9 @@ def choose_plan(model: nn.Module, device: torch.device, precision: str, setting:
     for part, modules in parts.items():
         candidates = _candidates(_narrow(modules), training)
         key = _cache_key(model, part, precision, device, training, cap)
-        record = cached.get(key) if isinstance(cached.get(key), dict) else None
-        if record is not None and record.get("choice") in candidates:
+        record = cached.get(key)
+        if (isinstance(record, dict) and isinstance(record.get("choice"), str) and record["choice"] in candidates
+                and isinstance(record.get("timings_ms", {}), dict)):  # anything else is measured again
             chosen[part], timings[part] = candidates[record["choice"]], dict(record.get("timings_ms", {}))
             sources.add("cached")
             continue

@@ -106,8 +106,9 @@ def _onednn_bf16_instructions() -> bool:
 def native_bf16(device: torch.device) -> bool:
     """Whether ``device`` computes bf16 natively (then ``precision: auto`` trains and infers in bf16)."""
     device = torch.device(device)
-    if device.type == "cuda":
-        return bool(torch.cuda.is_bf16_supported())
+    if device.type == "cuda":  # Ampere (sm_80) and newer; torch.cuda.is_bf16_supported() also counts emulation
+        index = device.index if device.index is not None else torch.cuda.current_device()
+        return torch.cuda.get_device_capability(index)[0] >= 8
     if device.type == "cpu":
         return _onednn_bf16_instructions()
     return False

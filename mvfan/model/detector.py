@@ -142,19 +142,6 @@ class MVFAN(nn.Module):
         self.fp32_point_ops = False
         self._anchor_cache: Dict[Tuple[Tuple[int, int], str], Tuple[Tensor, Tensor]] = {}
 
-    def use_channels_last(self, device: torch.device) -> bool:
-        """Store the 2D networks' weights channels_last and run them that way, with torch's kernels
-        (the ``native`` kernel plan, :mod:`mvfan.engine.kernels`). Returns whether the BEV backbone does.
-
-        On the CPU a network narrower than 16 channels keeps the default layout (torch 2.13's
-        oneDNN backward of narrow channels_last convolutions corrupts memory, see mvfan/ops/conv.py).
-        """
-        from mvfan.engine.kernels import apply_plan, choose_plan
-
-        plan = choose_plan(self, device, "fp32", "native")
-        apply_plan(self, plan)
-        return plan.parts["backbone"].channels_last
-
     # ------------------------------------------------------------------ forward
 
     def _kept_points(self, points: PointBatch) -> PointBatch:

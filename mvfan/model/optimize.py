@@ -27,6 +27,7 @@ The copy is for inference only: it refuses ``train()``.
 from __future__ import annotations
 
 import copy
+import sys
 from typing import List, Optional, Sequence, Union
 
 import torch
@@ -127,6 +128,10 @@ class InferenceModel(nn.Module):
         return self.model.decode(output, frame_ids)
 
 
+def _log(line: str) -> None:
+    print(f"mvfan: {line} (once per machine)", file=sys.stderr)
+
+
 def optimize_for_inference(model: MVFAN, precision: str = "fp32", *, device: Optional[torch.device] = None,
                            kernels: Union[str, KernelPlan] = "auto", fold_bn: bool = True,
                            point_ops_fp32: bool = True) -> InferenceModel:
@@ -158,7 +163,7 @@ def optimize_for_inference(model: MVFAN, precision: str = "fp32", *, device: Opt
             for conv in module.modules():
                 if isinstance(conv, (nn.Conv2d, nn.ConvTranspose2d)):
                     conv.to(torch.bfloat16)
-    plan = kernels if isinstance(kernels, KernelPlan) else choose_plan(fast, device, precision, kernels, training=False)
+    plan = kernels if isinstance(kernels, KernelPlan) else choose_plan(fast, device, precision, kernels, training=False, log=_log)
     apply_plan(fast, plan)
     fast.fp32_point_ops = precision == "bf16" and point_ops_fp32
     return InferenceModel(fast, precision, plan).eval()

@@ -147,6 +147,16 @@ def conv_transpose2d_weight_grad(x: Tensor, grad: Tensor, weight_shape: Sequence
     return dw.view(c_in, s, s, c_out).permute(0, 3, 1, 2).to(x.dtype)
 
 
+def _like(grad_w: Tensor, weight: Tensor) -> Tensor:
+    """The weight gradient in the weight's memory layout (so that optimizers and DDP buckets need no copy)."""
+    return grad_w if grad_w.stride() == weight.stride() else torch.empty_like(weight, dtype=grad_w.dtype).copy_(grad_w)
+
+
+def _bias_grad(grad: Tensor) -> Tensor:
+    """The bias gradient, summed in float32 (float64 for float64 gradients)."""
+    return grad.sum(dim=(0, 2, 3), dtype=torch.promote_types(grad.dtype, torch.float32)).to(grad.dtype)
+
+
 class _ConvGemmWeightGrad(torch.autograd.Function):
     """conv2d whose backward takes the input gradient from torch and the weight gradient from GEMMs."""
 
@@ -165,9 +175,9 @@ class _ConvGemmWeightGrad(torch.autograd.Function):
             grad_x = torch.ops.aten.convolution_backward(grad, x, weight, None, stride, padding, (1, 1), False, (0, 0), 1,
                                                          (True, False, False))[0]
         if ctx.needs_input_grad[1]:
-            grad_w = conv2d_weight_grad(x, grad, weight.shape, stride, padding)
+            grad_w = _like(conv2d_weight_grad(x, grad, weight.shape, stride, padding), weight)
         if has_bias and ctx.needs_input_grad[2]:
-            grad_b = grad.sum(dim=(0, 2, 3), dtype=torch.float32).to(grad.dtype)
+            grad_b = _bias_grad(grad)
         return grad_x, grad_w, grad_b, None, None
 
 
@@ -189,9 +199,9 @@ class _ConvTransposeGemmWeightGrad(torch.autograd.Function):
             grad_x = torch.ops.aten.convolution_backward(grad, x, weight, None, (stride, stride), (0, 0), (1, 1), True, (0, 0), 1,
                                                          (True, False, False))[0]
         if ctx.needs_input_grad[1]:
-            grad_w = conv_transpose2d_weight_grad(x, grad, weight.shape)
+            grad_w = _like(conv_transpose2d_weight_grad(x, grad, weight.shape), weight)
         if has_bias and ctx.needs_input_grad[2]:
-            grad_b = grad.sum(dim=(0, 2, 3), dtype=torch.float32).to(grad.dtype)
+            grad_b = _bias_grad(grad)
         return grad_x, grad_w, grad_b, None
 
 

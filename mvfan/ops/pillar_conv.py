@@ -110,6 +110,11 @@ class _PillarConv(torch.autograd.Function):
     @staticmethod
     def forward(ctx, values: Tensor, weight: Tensor, bias: Optional[Tensor], canvas: PillarCanvas, stride, padding,
                 out_dtype: torch.dtype) -> Tensor:
+        with torch.autocast(values.device.type, enabled=False):  # autocast would run the products and sums in bf16
+            return _PillarConv._forward(ctx, values, weight, bias, canvas, stride, padding, out_dtype)
+
+    @staticmethod
+    def _forward(ctx, values, weight, bias, canvas, stride, padding, out_dtype):
         c_out, c_in, kh, kw = weight.shape
         kept, which, tap, out_rows, (ho, wo) = _taps(canvas, (kh, kw), stride, padding)
         work = torch.promote_types(out_dtype, torch.float32)  # float32 sums (float64 for float64 inputs)
@@ -132,6 +137,11 @@ class _PillarConv(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad: Tensor):
+        with torch.autocast(grad.device.type, enabled=False):
+            return _PillarConv._backward(ctx, grad)
+
+    @staticmethod
+    def _backward(ctx, grad):
         mine, w2, kept, which, tap, out_rows = ctx.saved_tensors
         shape, values_dtype, weight_dtype, bias_dtype, (kh, kw, c_in, c_out) = ctx.conf
         g_rows = grad.permute(0, 2, 3, 1).reshape(-1, c_out)  # (B*Ho*Wo, C_out), a view for channels_last
