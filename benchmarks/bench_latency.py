@@ -17,11 +17,11 @@ import sys
 import torch
 
 from mvfan.bench import PRECISIONS, BenchOptions, _tables, format_results, ratios, run_bench, split_names
+from mvfan.engine.machine import MachineInfo
 
 
 def markdown(results, scaling) -> str:
-    m = results["machine"]
-    lines = [f"Machine: {m['name']} ({m['isa']}; kernels {m['kernels']}; {m['threads']} threads; torch {m['torch']}).", "",
+    lines = [f"Machine: {MachineInfo(**results['machine']).line()}.", "",
              "| input | model | precision | points | median ms | p90 ms | FPS | peak MB | stages (median ms) |",
              "|---|---|---|---|---|---|---|---|---|"]
     for name, models in _tables(results).items():

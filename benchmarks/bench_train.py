@@ -111,7 +111,7 @@ def main() -> None:
     parser.add_argument("--config", default="demo")
     parser.add_argument("--compare", choices=("deterministic", "layout", "precision", "kernels"), default="kernels")
     parser.add_argument("--kernels", default="auto,native", help="--compare kernels: two train.kernels settings A,B (default auto,native)")
-    parser.add_argument("--steps", type=int, default=20, help="timed steps per setting (default 20)")
+    parser.add_argument("--steps", type=int, default=20, help="timed steps per setting, in blocks of 5 (rounded down, at least 5; default 20)")
     parser.add_argument("--batch-size", type=int, default=None, help="default: the config's train.batch_size")
     parser.add_argument("--precision", default=None, help="default: the config's train.precision (auto: by the machine)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")

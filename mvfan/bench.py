@@ -454,9 +454,9 @@ def format_results(results: Dict[str, Any]) -> str:
     scaling = "scaling" in results
     table = _tables(results)
     if results.get("machine"):
-        m = results["machine"]
-        bf16 = "native bf16" if m["native_bf16"] else "no native bf16"
-        lines.append(f"machine: {m['name']} ({m['isa']}; kernels {m['kernels']}; {bf16}; {m['threads']} threads; torch {m['torch']})")
+        from mvfan.engine.machine import MachineInfo
+
+        lines.append(f"machine: {MachineInfo(**results['machine']).line()}")
     kernels = sorted({(model, f["kernels"]) for models in table.values() for model, per in models.items() for f in per.values()})
     lines += [f"layout of {model}: {k}" for model, k in kernels]
     head = f"{'points' if scaling else 'input':<10}{'model':<14}{'prec':<6}{'pts':>7}{'median':>9}{'p90':>9}{'FPS':>7}{'peak MB':>9}  stages (median ms)"

@@ -31,6 +31,7 @@ from mvfan.model.multiview import ViewEncoder
 from mvfan.model.positional_map import PositionalMap
 from mvfan.model.postprocess import decode_detections
 from mvfan.model.radar_backbone import RadarFeatureBackbone
+from mvfan.ops.common import autocast_dtype
 from mvfan.ops.pillar_conv import PillarCanvas
 from mvfan.ops.pillarize import pillar_to_points
 from mvfan.ops.scatter import scatter_max
@@ -177,7 +178,7 @@ class MVFAN(nn.Module):
                 x = self.radar_backbone(m0.float() if self.fp32_point_ops else m0, xyz, radar, offsets)  # (N, d0)
         else:
             x = m0  # (N, d0)
-        low = _autocast_dtype(xyz.device)
+        low = autocast_dtype(xyz.device)
         if self.fp32_point_ops and low is not None:
             # The backbone's first conv casts its input to the autocast dtype anyway; casting before
             # the scatter gives the same canvas at half the memory (the max commutes with rounding).
@@ -239,15 +240,6 @@ class MVFAN(nn.Module):
     def decode(self, output: ModelOutput, frame_ids: Sequence[str]) -> List[Detections]:
         """Detections per frame (radar frame) from a forward's output."""
         return decode_detections(output.head, output.anchors, frame_ids, self.classes, **self.decode_kwargs)
-
-
-def _autocast_dtype(device: torch.device) -> Optional[torch.dtype]:
-    """The dtype autocast casts to on ``device`` here, or None when autocast is off."""
-    if hasattr(torch, "get_autocast_dtype"):  # torch >= 2.4
-        return torch.get_autocast_dtype(device.type) if torch.is_autocast_enabled(device.type) else None
-    if device.type == "cpu":
-        return torch.get_autocast_cpu_dtype() if torch.is_autocast_cpu_enabled() else None
-    return torch.get_autocast_gpu_dtype() if torch.is_autocast_enabled() else None
 
 
 def foreground_mask(xyz: Tensor, offsets: Tensor, batch: Batch) -> Tensor:

@@ -36,9 +36,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from mvfan.ops.common import autocast_dtype
+from mvfan.ops.common import pair as _pair
 from mvfan.ops.pillar_conv import PillarCanvas, conv2d_from_pillars
 
-__all__ = ["MIN_CHANNELS_LAST_CPU", "WEIGHT_GRADS", "Conv2d", "ConvTranspose2d", "autocast_dtype", "conv2d_weight_grad", "conv_transpose2d_weight_grad"]
+__all__ = ["MIN_CHANNELS_LAST_CPU", "WEIGHT_GRADS", "Conv2d", "ConvTranspose2d", "conv2d_weight_grad", "conv_transpose2d_weight_grad"]
 
 WEIGHT_GRADS = ("native", "gemm")
 # torch 2.13's CPU (oneDNN) backward of a strided 1x1 convolution on a channels_last input with
@@ -49,19 +51,6 @@ MIN_CHANNELS_LAST_CPU = 16
 # the L2 cache while the k x k taps reuse it (measured 1.3x faster than whole-map GEMMs for 64
 # channels; no difference for 256).
 _CHUNK_VALUES = 1 << 20
-
-
-def autocast_dtype(device: torch.device) -> Optional[torch.dtype]:
-    """The dtype autocast casts to on ``device`` here, or None when autocast is off."""
-    if hasattr(torch, "get_autocast_dtype"):  # torch >= 2.4
-        return torch.get_autocast_dtype(device.type) if torch.is_autocast_enabled(device.type) else None
-    if device.type == "cpu":
-        return torch.get_autocast_cpu_dtype() if torch.is_autocast_cpu_enabled() else None
-    return torch.get_autocast_gpu_dtype() if torch.is_autocast_enabled() else None
-
-
-def _pair(v) -> Tuple[int, int]:
-    return (int(v), int(v)) if isinstance(v, int) else (int(v[0]), int(v[1]))
 
 
 def _rows_nhwc(t: Tensor, pad_bottom: int, pad_right: int, pad_top: int = 0, pad_left: int = 0) -> Tensor:

@@ -20,6 +20,7 @@ from typing import Optional, Tuple
 import torch
 from torch import Tensor
 
+from mvfan.ops.common import autocast_dtype, pair
 from mvfan.ops.pillarize import Pillars, scatter_to_canvas
 
 __all__ = ["PillarCanvas", "conv2d_from_pillars"]
@@ -166,9 +167,6 @@ def conv2d_from_pillars(canvas: PillarCanvas, weight: Tensor, bias: Optional[Ten
     Returns:
         (B, C_out, H_out, W_out) in the canvas's layout.
     """
-    from mvfan.ops.conv import autocast_dtype
-
-    pair = lambda v: (int(v), int(v)) if isinstance(v, int) else (int(v[0]), int(v[1]))  # noqa: E731
     values = canvas.values
     low = autocast_dtype(values.device)
     out_dtype = low or torch.promote_types(values.dtype, weight.dtype)
