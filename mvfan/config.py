@@ -166,6 +166,14 @@ class ModelConfig:
         matched_iou, unmatched_iou: per class BEV IoU above which an anchor is positive and
             below which it is background.
         weight_cls, weight_ax, weight_loc, weight_dir, weight_dir_cls: loss weights (Eq. loss_total).
+        yaw_in_loc: the yaw's sine residual as the 7th term of L_loc (weight_loc), as in SECOND and
+            OpenPCDet, instead of a separate L_dir weighted weight_dir (the paper's Eq. loss_total read
+            literally; weight_dir is then unused). docs/results.md measures both.
+        loss_normalize: ``"batch"``: every term divided by the positive anchors of the whole batch;
+            ``"frame"``: each frame's terms by its own positives, then averaged over the frames (OpenPCDet).
+        pfn_norm: BatchNorm statistics of the pillar feature nets over the kept ``"points"``, or over
+            every ``"slots"`` of the padded pillars x max_points tensor, empty slots included (OpenPCDet).
+        pfn_z_centre: decorate BEV points with ``z - centre_z`` as well as x and y (OpenPCDet's PillarVFE).
         score_threshold, nms_iou_threshold, nms_pre_max, max_detections: decoding.
     """
 
@@ -195,6 +203,10 @@ class ModelConfig:
     weight_loc: float = 2.0
     weight_dir: float = 0.2
     weight_dir_cls: float = 0.2
+    yaw_in_loc: bool = False
+    loss_normalize: Literal["batch", "frame"] = "batch"
+    pfn_norm: Literal["points", "slots"] = "points"
+    pfn_z_centre: bool = False
     score_threshold: float = 0.1
     nms_iou_threshold: float = 0.01
     nms_pre_max: int = 1000

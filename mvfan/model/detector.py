@@ -100,6 +100,7 @@ class MVFAN(nn.Module):
         anchor_sizes: Sequence[Sequence[float]], anchor_z: Sequence[float], anchor_rotations: Sequence[float],
         matched_iou: Sequence[float], unmatched_iou: Sequence[float],
         max_points_per_pillar: int = 10, pfn_channels: int = 64, view_channels: int = 64,
+        pfn_norm: str = "points", pfn_z_centre: bool = False,
         view_strides: Sequence[int] = (1, 2, 4), knn_k: int = 16, pm_channels: int = 64, fa_blocks: int = 3,
         fa_sample_ratio: float = 0.5, backbone: Optional[dict] = None, head_loss: HeadLossConfig = HeadLossConfig(),
         weight_ax: float = 1.0, decode: Optional[dict] = None,
@@ -118,7 +119,8 @@ class MVFAN(nn.Module):
         self.register_buffer("feature_std", torch.tensor(std), persistent=False)
         c = len(self.point_features)
         view = dict(pfn_channels=pfn_channels, resnet_strides=tuple(view_strides),
-                    resnet_channels=(view_channels,) * len(view_strides), max_points_per_pillar=max_points_per_pillar)
+                    resnet_channels=(view_channels,) * len(view_strides), max_points_per_pillar=max_points_per_pillar,
+                    pfn_norm=pfn_norm, pfn_z_centre=pfn_z_centre)
         self.bev_view = ViewEncoder(bev_grid, "bev", c, out_channels=view_channels if multi_view else pfn_channels,
                                     use_resnet=multi_view, **view)
         self.cyl_view = ViewEncoder(cylinder_grid, "cylinder", c, out_channels=view_channels, **view) if multi_view else None

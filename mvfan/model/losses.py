@@ -15,9 +15,14 @@ few tenths at most, and a small beta keeps their gradient near L1's.
 
 ``total = 1 * cls + 2 * loc + 0.2 * dir + 0.2 * dir_cls``; the detector adds ``L_ax``.
 
-Normalisation differs slightly from OpenPCDet (which divides by each frame's positives, then
-averages frames): one batch-wide count, so a frame with no objects does not weigh its
-background as much as a frame full of cars.
+Two choices of the config (``model.yaw_in_loc``, ``model.loss_normalize``; docs/results.md measures them):
+
+* ``yaw_in_loc``: the sine term is the 7th residual of ``loc`` (weight 2, as in SECOND and OpenPCDet)
+  instead of a separate term weighted 0.2 (the paper's Eq. loss_total read literally). ``dir`` is
+  still reported, but not added to ``total`` a second time.
+* ``normalize``: ``"batch"`` divides every term by the positive anchors of the whole batch, so a
+  frame with no objects does not weigh its background as much as a frame full of cars;
+  ``"frame"`` divides each frame's terms by that frame's positives and averages the frames (OpenPCDet).
 
 All terms are computed in float32 (also under bf16 autocast), and with no positive anchor
 ``loc``, ``dir`` and ``dir_cls`` are exactly 0 while ``cls`` still trains the background.
@@ -26,6 +31,7 @@ All terms are computed in float32 (also under bf16 autocast), and with no positi
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 import torch
 import torch.nn.functional as F
@@ -48,6 +54,12 @@ class HeadLossConfig:
     focal_gamma: float = 2.0
     smooth_l1_beta: float = 1.0 / 9.0
     dir_offset: float = DIR_OFFSET
+    yaw_in_loc: bool = False
+    normalize: str = "batch"
+
+    def __post_init__(self) -> None:
+        if self.normalize not in ("batch", "frame"):
+            raise ValueError(f"normalize must be 'batch' or 'frame', got {self.normalize!r}")
 
 
 @dataclass(frozen=True)
@@ -123,30 +135,46 @@ def _losses(head_output: HeadOutput, anchors: Tensor, targets: AssignResult, box
         )
     cls_target = targets.cls_target.to(cls_logits.device)  # (B, A)
     positive = cls_target > 0  # (B, A)
-    normaliser = positive.sum().clamp(min=1).float()  # ()
+    if config.normalize == "frame":  # each frame by its positives, then the mean over frames
+        frame_weight = 1.0 / (positive.sum(1).clamp(min=1).float() * b)  # (B,)
+        weight_pos = frame_weight.unsqueeze(1).expand(b, a)[positive]  # (P,)
+
+        def reduce(values: Tensor, weights: Tensor) -> Tensor:
+            return (values * weights).sum()
+    else:  # one count for the batch
+        normaliser = positive.sum().clamp(min=1).float()  # ()
+        frame_weight = weight_pos = None
+
+        def reduce(values: Tensor, weights: Optional[Tensor]) -> Tensor:
+            return values.sum() / normaliser
 
     one_hot = F.one_hot(cls_target.clamp(min=0), num_classes + 1)[..., 1:].float()  # (B, A, C), bg = zeros
     cared = (cls_target >= 0).float().unsqueeze(-1)  # (B, A, 1)
     focal = sigmoid_focal_loss(cls_logits, one_hot, alpha=config.focal_alpha, gamma=config.focal_gamma)  # (B, A, C)
-    cls_loss = (focal * cared).sum() / normaliser
+    cls_loss = reduce(focal * cared, None if frame_weight is None else frame_weight.view(b, 1, 1))  # (B, A, C) -> ()
 
     anchors_pos = anchors.float().to(deltas.device).expand(b, a, -1)[positive]  # (P, 7)
     gt_pos = targets.matched_boxes.float().to(deltas.device)[positive]  # (P, 7)
     pred_pos = deltas[positive]  # (P, 7)
     target_pos = box_coder.encode(gt_pos, anchors_pos)  # (P, 7)
-    loc_loss = _smooth_l1(pred_pos[:, :6] - target_pos[:, :6], config.smooth_l1_beta).sum() / normaliser
+    loc_loss = reduce(_smooth_l1(pred_pos[:, :6] - target_pos[:, :6], config.smooth_l1_beta),
+                      None if weight_pos is None else weight_pos.unsqueeze(1))  # (P, 6) -> ()
     # yaw_pred - yaw_gt = (yaw_a + dyaw_pred) - (yaw_a + dyaw_gt)
     sin_diff = torch.sin(pred_pos[:, 6] - target_pos[:, 6])  # (P,)
-    dir_loss = _smooth_l1(sin_diff, config.smooth_l1_beta).sum() / normaliser
+    dir_loss = reduce(_smooth_l1(sin_diff, config.smooth_l1_beta), weight_pos)
 
     num_bins = dir_logits.shape[-1]
     dir_target = direction_target(gt_pos[:, 6], num_bins=num_bins, dir_offset=config.dir_offset)  # (P,)
-    dir_cls_loss = F.cross_entropy(dir_logits[positive], dir_target, reduction="sum") / normaliser
+    dir_cls_loss = reduce(F.cross_entropy(dir_logits[positive], dir_target, reduction="none"), weight_pos)
 
-    total = (
-        config.cls_weight * cls_loss
-        + config.loc_weight * loc_loss
-        + config.dir_weight * dir_loss
-        + config.dir_cls_weight * dir_cls_loss
-    )
+    if config.yaw_in_loc:  # the sine residual is L_loc's 7th term
+        loc_loss = loc_loss + dir_loss
+        total = config.cls_weight * cls_loss + config.loc_weight * loc_loss + config.dir_cls_weight * dir_cls_loss
+    else:
+        total = (
+            config.cls_weight * cls_loss
+            + config.loc_weight * loc_loss
+            + config.dir_weight * dir_loss
+            + config.dir_cls_weight * dir_cls_loss
+        )
     return HeadLosses(total=total, cls=cls_loss, loc=loc_loss, dir=dir_loss, dir_cls=dir_cls_loss)

@@ -252,6 +252,8 @@ class ViewEncoder(nn.Module):
         max_points_per_pillar: PFN cap per pillar; points beyond it still get their pillar's feature.
         use_resnet: False skips the pseudo-image ResNet; the point features are then the PFN pillar
             features, so ``out_channels`` must equal ``pfn_channels``.
+        pfn_norm: the PFN's BatchNorm over ``"points"`` or padded ``"slots"`` (:class:`PillarFeatureNet`).
+        pfn_z_centre: BEV view: decorate with ``z - centre_z`` too (:func:`decorate_bev`).
     """
 
     def __init__(
@@ -265,6 +267,8 @@ class ViewEncoder(nn.Module):
         out_channels: int = 64,
         max_points_per_pillar: int = 10,
         use_resnet: bool = True,
+        pfn_norm: str = "points",
+        pfn_z_centre: bool = False,
     ) -> None:
         super().__init__()
         if view not in ("bev", "cylinder"):
@@ -278,7 +282,9 @@ class ViewEncoder(nn.Module):
         self.num_point_features = num_point_features
         self.out_channels = out_channels
         self.max_points_per_pillar = max_points_per_pillar
-        self.pfn = PillarFeatureNet(decorated_channels(num_point_features, view), pfn_channels)
+        self.pfn_z_centre = bool(pfn_z_centre) and view == "bev"
+        self.pfn = PillarFeatureNet(decorated_channels(num_point_features, view, self.pfn_z_centre), pfn_channels,
+                                    norm=pfn_norm, max_points_per_pillar=max_points_per_pillar)
         self.resnet = MultiScaleResNet(pfn_channels, resnet_channels, resnet_strides, out_channels) if use_resnet else None
 
     def forward(self, xyz: Tensor, features: Tensor, offsets: Tensor, canvas_channels_last: Optional[bool] = None) -> ViewFeatures:
@@ -300,7 +306,7 @@ class ViewEncoder(nn.Module):
             raise ValueError(f"features must be ({xyz.shape[0]}, {self.num_point_features}), got {tuple(features.shape)}")
         if self.view == "bev":
             pillars = pillarize(xyz, offsets, self.grid, max_points_per_pillar=self.max_points_per_pillar)
-            decorated = decorate_bev(xyz, features, pillars)  # (N, C + 5)
+            decorated = decorate_bev(xyz, features, pillars, z_centre=self.pfn_z_centre)  # (N, C + 5 or 6)
         else:
             cyl = cylinder_coords(xyz)  # (N, 3)
             pillars = pillarize(cyl, offsets, self.grid, max_points_per_pillar=self.max_points_per_pillar)

@@ -5,11 +5,12 @@ feature is the max over its kept points of ``ReLU(BN(Linear(decorated point)))``
 
 Decorated channels, in order (``C`` = the raw point features handed in, e.g. all 7 VoD columns):
 
-* BEV view, ``C + 5`` channels::
+* BEV view, ``C + 5`` channels (``C + 6`` with ``z_centre``)::
 
       [0, C)      the raw point features, unchanged
       C + 0..2    x - mean_x, y - mean_y, z - mean_z   (mean over the kept points of the pillar)
       C + 3..4    x - centre_x, y - centre_y           (centre of the pillar's BEV cell)
+      C + 5       z - centre_z                         (only with ``z_centre``: OpenPCDet's PillarVFE)
 
 * Cylinder view, ``C + 8`` channels::
 
@@ -17,6 +18,14 @@ Decorated channels, in order (``C`` = the raw point features handed in, e.g. all
       C + 0..2    rho, phi, z                         (cylinder coordinates of the point)
       C + 3..5    rho - mean_rho, phi - mean_phi, z - mean_z   (mean over the kept points)
       C + 6..7    phi - centre_phi, z - centre_z      (centre of the pillar's (phi, z) cell)
+
+The PointPillars paper decorates with the x, y offsets from the pillar centre; OpenPCDet's
+PillarVFE (the code base of the published Astyx baselines) adds z as well: ``model.pfn_z_centre``.
+
+BatchNorm statistics of the PFN (``model.pfn_norm``): ``"points"`` normalises over the kept points
+only; ``"slots"`` reproduces OpenPCDet, whose PFN runs on the padded (pillars x max_points) tensor:
+the empty slots hold zeros (so the bias-free Linear gives zeros), they enter the BatchNorm statistics,
+and their ``ReLU(BN(0))`` enters the max of every pillar with fewer than max_points points.
 
 The pillar means are taken over the points the PFN keeps (``Pillars.point_keep``), so the
 decoration of a pillar does not depend on points that its max never sees; the points beyond the cap
@@ -36,15 +45,19 @@ from mvfan.ops.scatter import scatter_max, scatter_mean
 
 VIEWS = ("bev", "cylinder")
 _EXTRA_CHANNELS = {"bev": 3 + 2, "cylinder": 3 + 3 + 2}
+PFN_NORMS = ("points", "slots")
 
 
-def decorated_channels(num_features: int, view: str) -> int:
-    """Width of the decorated points of ``view`` ("bev" or "cylinder") for ``num_features`` raw columns."""
+def decorated_channels(num_features: int, view: str, z_centre: bool = False) -> int:
+    """Width of the decorated points of ``view`` ("bev" or "cylinder") for ``num_features`` raw columns.
+
+    ``z_centre`` adds the BEV view's ``z - centre_z`` column (the cylinder view has its z offset already).
+    """
     if view not in _EXTRA_CHANNELS:
         raise ValueError(f"view must be one of {VIEWS}, got {view!r}")
     if num_features < 0:
         raise ValueError(f"num_features must be >= 0, got {num_features}")
-    return num_features + _EXTRA_CHANNELS[view]
+    return num_features + _EXTRA_CHANNELS[view] + int(bool(z_centre) and view == "bev")
 
 
 class PointBatchNorm1d(nn.BatchNorm1d):
@@ -81,12 +94,21 @@ class PillarFeatureNet(nn.Module):
     Args:
         in_channels: width of the decorated points, see :func:`decorated_channels`.
         out_channels: width of the pillar features (64 in the paper).
+        norm: ``"points"`` (BatchNorm over the kept points) or ``"slots"`` (over the padded
+            pillars x ``max_points_per_pillar`` slots, empty ones included, as OpenPCDet; module docstring).
+        max_points_per_pillar: the slots per pillar of ``"slots"``.
     """
 
-    def __init__(self, in_channels: int, out_channels: int = 64) -> None:
+    def __init__(self, in_channels: int, out_channels: int = 64, norm: str = "points", max_points_per_pillar: int = 10) -> None:
         super().__init__()
+        if norm not in PFN_NORMS:
+            raise ValueError(f"norm must be one of {PFN_NORMS}, got {norm!r}")
+        if max_points_per_pillar < 1:
+            raise ValueError(f"max_points_per_pillar must be >= 1, got {max_points_per_pillar}")
         self.in_channels = in_channels
         self.out_channels = out_channels
+        self.norm = norm
+        self.max_points_per_pillar = max_points_per_pillar
         self.layer = LinearBNReLU(in_channels, out_channels)
 
     def forward(self, decorated: Tensor, pillars: Pillars) -> Tensor:
@@ -97,14 +119,57 @@ class PillarFeatureNet(nn.Module):
             pillars: the pillars of the N points.
 
         Returns:
-            (P, out_channels) features, P = ``pillars.num_pillars``; BN statistics come from the kept
-            points only.
+            (P, out_channels) features, P = ``pillars.num_pillars``; BN statistics from the kept points
+            (``"points"``) or from every slot of the padded pillars (``"slots"``).
         """
         if decorated.dim() != 2 or decorated.shape[1] != self.in_channels:
             raise ValueError(f"PillarFeatureNet expects (N, {self.in_channels}) decorated points, got {tuple(decorated.shape)}")
         keep = pillars.point_keep  # (N,) bool
-        x = self.layer(decorated[keep])  # (K, C_in) -> (K, C_out)
-        return scatter_max(x, pillars.point_pillar[keep], pillars.num_pillars)  # (K, C_out) -> (P, C_out)
+        kept_pillar = pillars.point_pillar[keep]  # (K,)
+        if self.norm == "points":
+            x = self.layer(decorated[keep])  # (K, C_in) -> (K, C_out)
+            return scatter_max(x, kept_pillar, pillars.num_pillars)  # (K, C_out) -> (P, C_out)
+        x = self.layer.linear(decorated[keep])  # (K, C_in) -> (K, C_out)
+        k, p = x.shape[0], pillars.num_pillars
+        empty = p * self.max_points_per_pillar - k  # zero slots of the padded tensor
+        if empty < 0:
+            raise ValueError(f"PillarFeatureNet: {k} kept points in {p} pillars exceed max_points_per_pillar "
+                             f"{self.max_points_per_pillar}; build it with the pillarizer's cap")
+        # One zero row stands for every empty slot in the output; all of them enter the statistics.
+        slots = torch.cat([x, x.new_zeros(1, x.shape[1])]) if empty else x  # (K [+ 1], C_out)
+        if self.training and empty > 1:
+            weight = torch.ones(slots.shape[0], 1, dtype=slots.dtype, device=slots.device)
+            weight[-1] = empty
+            y = F.relu(_weighted_batch_norm(self.layer.norm, slots, weight, k + empty))
+        else:
+            y = F.relu(self.layer.norm(slots))  # training with one empty slot: it is a plain row
+        pooled = scatter_max(y[:k], kept_pillar, p)  # (K, C_out) -> (P, C_out)
+        if not empty:
+            return pooled
+        count = torch.bincount(kept_pillar, minlength=p)  # (P,)
+        short = (count < self.max_points_per_pillar).unsqueeze(1)  # (P, 1) pillars with empty slots
+        return torch.where(short, torch.maximum(pooled, y[k]), pooled)  # (P, C_out)
+
+
+def _weighted_batch_norm(norm: nn.BatchNorm1d, x: Tensor, weight: Tensor, n: int) -> Tensor:
+    """Training-mode BatchNorm of (R, C) rows where row r stands for ``weight[r]`` equal rows (n in all).
+
+    Normalises ``x`` with the statistics of the n expanded rows (biased variance) and updates the
+    running statistics as :class:`nn.BatchNorm1d` would have on them (unbiased variance; momentum
+    None is the cumulative average, as :func:`mvfan.model.norm.recompute_batchnorm_stats` sets it).
+    """
+    dtype = x.dtype
+    work = torch.promote_types(dtype, torch.float32)  # statistics in float32 at least, also under bf16 autocast
+    x, weight = x.to(work), weight.to(work)
+    mean = (x * weight).sum(0) / n  # (C,)
+    var = ((x - mean).square() * weight).sum(0) / n  # (C,)
+    if norm.track_running_stats:
+        with torch.no_grad():
+            norm.num_batches_tracked.add_(1)
+            m = 1.0 / float(norm.num_batches_tracked) if norm.momentum is None else norm.momentum
+            norm.running_mean.mul_(1 - m).add_(mean.detach().to(norm.running_mean.dtype), alpha=m)
+            norm.running_var.mul_(1 - m).add_((var.detach() * (n / max(n - 1, 1))).to(norm.running_var.dtype), alpha=m)
+    return ((x - mean) * torch.rsqrt(var + norm.eps) * norm.weight + norm.bias).to(dtype)
 
 
 def _pillar_mean(values: Tensor, pillars: Pillars) -> Tensor:
@@ -120,16 +185,17 @@ def _check_points(name: str, t: Tensor, n: int, width: int = -1) -> None:
         raise ValueError(f"{name} must have shape {want}, got {tuple(t.shape)}")
 
 
-def decorate_bev(xyz: Tensor, features: Tensor, pillars: Pillars) -> Tensor:
+def decorate_bev(xyz: Tensor, features: Tensor, pillars: Pillars, z_centre: bool = False) -> Tensor:
     """Decorate points for the BEV PFN (channel layout in the module docstring).
 
     Args:
         xyz: (N, 3) float point positions (x, y, z) in metres, the coordinates pillarized on the BEV grid.
         features: (N, C) float raw point features.
         pillars: BEV pillars of the N points.
+        z_centre: also ``z - centre_z`` (OpenPCDet's PillarVFE).
 
     Returns:
-        (N, C + 5) decorated points, dtype of ``features``.
+        (N, C + 5) decorated points (C + 6 with ``z_centre``), dtype of ``features``.
     """
     n = pillars.point_pillar.shape[0]
     _check_points("xyz", xyz, n, 3)
@@ -137,8 +203,8 @@ def decorate_bev(xyz: Tensor, features: Tensor, pillars: Pillars) -> Tensor:
     xyz = xyz.to(features.dtype)
     centre = pillar_centres(pillars, xyz.dtype)[pillars.point_pillar]  # (P, 3) -> (N, 3)
     to_mean = xyz - _pillar_mean(xyz, pillars)  # (N, 3)
-    to_centre = xyz[:, 0:2] - centre[:, 0:2]  # (N, 2)
-    return torch.cat([features, to_mean, to_centre], dim=1)  # (N, C + 5)
+    to_centre = xyz[:, 0:3 if z_centre else 2] - centre[:, 0:3 if z_centre else 2]  # (N, 2 or 3)
+    return torch.cat([features, to_mean, to_centre], dim=1)  # (N, C + 5 or 6)
 
 
 def cylinder_coords(xyz: Tensor) -> Tensor:
