@@ -28,6 +28,7 @@ subcommands:
   evaluate   score a checkpoint or a folder of detection files with the official VoD or Astyx protocol
   predict    write a split's detection files with a checkpoint (for the official devkits)
   visualize  draw bird's-eye-view PNGs of ground truth and a checkpoint's detections
+  export     write a checkpoint's weights and resolved config alone (a file to share)
   demo       simulate a small VoD dataset, train MVFAN, evaluate and draw it, in minutes on a CPU
   bench      inference latency per frame of PointPillars and MVFAN (median, p90, stages, memory)
   perturb    write a detection folder from a split's ground truth with noise, misses and false positives

@@ -230,11 +230,33 @@ def run_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def add_export(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("export", help="write a checkpoint's weights and resolved config alone, to share or commit",
+                       description="Copy the model state and resolved config of a training checkpoint to a new file, without "
+                       "the optimizer, RNG states, metrics and run history. predict, evaluate and visualize read it like any "
+                       "checkpoint (torch.load with weights_only=True).")
+    p.add_argument("checkpoint", help="a checkpoint file (RUN_DIR/checkpoints/best.pt or last.pt)")
+    p.add_argument("out", help="the file to write")
+    p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    p.set_defaults(run=run_export)
+
+
+def run_export(args: argparse.Namespace) -> int:
+    from mvfan.engine.checkpoint import export_weights, load_checkpoint
+
+    path = export_weights(args.checkpoint, args.out, overwrite=args.overwrite)
+    src = load_checkpoint(args.checkpoint)
+    where = f"step {src['step']}, epoch {src['epoch']}" if "step" in src and "epoch" in src else "no training position recorded"
+    print(f"mvfan export: wrote {path} ({path.stat().st_size / 1e6:.1f} MB), the weights and config of {args.checkpoint} ({where})")
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     add_train(sub)
     add_predict(sub)
     add_visualize(sub)
     add_demo(sub)
+    add_export(sub)
 
 
 __all__ = ["add_evaluate_checkpoint_options", "evaluate_checkpoint", "register"]

@@ -156,6 +156,33 @@ def test_load_model_rebuilds_the_model_from_the_checkpoint_alone(tmp_path):
         ckpt.load_model(bad)
 
 
+def test_export_keeps_the_weights_and_config_only(tmp_path):
+    from mvfan.cli import main
+    from mvfan.model import build_model
+
+    cfg = load_config("vod_pointpillars", TINY)
+    torch.manual_seed(0)
+    model = build_model(cfg)
+    full = {"config": config_to_dict(cfg), "model": ckpt.model_state(model), "step": 7, "epoch": 1,
+            "optimizer": {"state": {}, "param_groups": []}, "rng": ckpt.capture_rng(), "metrics": {"x": 1.0}}
+    src = ckpt.save_checkpoint(tmp_path / "last.pt", full)
+    assert main(["export", str(src), str(tmp_path / "w.pt")]) == 0
+    state = torch.load(tmp_path / "w.pt", weights_only=True)
+    assert set(state) == {"format", "version", "mvfan_version", "config", "model"}
+    rebuilt, cfg2, _ = ckpt.load_model(tmp_path / "w.pt")
+    assert cfg2 == cfg
+    for (k, a), (_, b) in zip(model.state_dict().items(), rebuilt.state_dict().items()):
+        assert torch.equal(a, b), k
+    with pytest.raises(ckpt.CheckpointError, match="exists; pass --overwrite"):
+        ckpt.export_weights(src, tmp_path / "w.pt")
+    assert main(["export", str(src), str(tmp_path / "w.pt"), "--overwrite"]) == 0
+    wrong = dict(full, model={k: v for i, (k, v) in enumerate(full["model"].items()) if i})
+    bad = ckpt.save_checkpoint(tmp_path / "bad.pt", wrong)
+    with pytest.raises(ckpt.CheckpointError, match="do not fit"):
+        ckpt.export_weights(bad, tmp_path / "bad_w.pt")
+    assert not (tmp_path / "bad_w.pt").exists()
+
+
 # --------------------------------------------------------------------------- run folder, logs, precision
 
 

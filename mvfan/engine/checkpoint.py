@@ -30,8 +30,8 @@ from mvfan.config import Config, config_from_dict
 from mvfan.engine.runtime import kill_point
 from mvfan.errors import MvfanError, PathLike
 
-__all__ = ["CheckpointError", "capture_rng", "load_checkpoint", "load_model", "remove_stale_temporaries", "restore_rng",
-           "save_checkpoint"]
+__all__ = ["CheckpointError", "capture_rng", "export_weights", "load_checkpoint", "load_model", "remove_stale_temporaries",
+           "restore_rng", "save_checkpoint"]
 
 FORMAT = "mvfan-checkpoint"
 VERSION = 1
@@ -153,6 +153,30 @@ def load_model(path: PathLike, device: Any = "cpu") -> Tuple[torch.nn.Module, Co
     except RuntimeError as err:
         raise CheckpointError(f"{path}: the weights do not fit the model of its stored config: {str(err).splitlines()[0]}") from None
     return model.to(device).eval(), cfg, state
+
+
+def export_weights(src: PathLike, dst: PathLike, *, overwrite: bool = False) -> Path:
+    """Write the model state and resolved config of checkpoint ``src`` alone to ``dst`` (a file to share).
+
+    The result has the checkpoint header, ``config`` and ``model`` and nothing else (no optimizer,
+    RNG, metrics or run history); :func:`load_model` and every inference command read it.
+
+    Raises:
+        CheckpointError: ``src`` is not a readable checkpoint, its weights do not fit its config, or
+            ``dst`` exists and ``overwrite`` is False.
+    """
+    dst = Path(dst)
+    if dst.exists() and not overwrite:
+        raise CheckpointError(f"{dst}: exists; pass --overwrite to replace it")
+    state = load_checkpoint(src)
+    cfg = checkpoint_config(state, src)
+    from mvfan.model import build_model
+
+    try:
+        build_model(cfg).load_state_dict(state["model"])
+    except RuntimeError as err:
+        raise CheckpointError(f"{src}: the weights do not fit the model of its stored config: {str(err).splitlines()[0]}") from None
+    return save_checkpoint(dst, {"config": state["config"], "model": state["model"]})
 
 
 def model_state(model: torch.nn.Module) -> Dict[str, torch.Tensor]:
