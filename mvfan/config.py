@@ -93,25 +93,47 @@ class DataConfig:
 
 @dataclass(frozen=True)
 class AugmentConfig:
-    """Training-time augmentation (Sec. 4.3: flip and global scaling only).
+    """Training-time augmentation (Sec. 4.3: flip and global scaling only; ground-truth sampling as an option).
 
     Attributes:
         flip_y_prob: probability of a flip about the x axis (y -> -y, yaw -> -yaw), in [0, 1].
         scale_range: ``(lo, hi)`` range of the global scaling factor of positions and boxes,
             ``0 < lo <= hi``; velocities are not scaled.
         shuffle_points: shuffle the order of each frame's points.
+        gt_sampling: paste objects of other training frames into each training frame, where they
+            were recorded (OpenPCDet's ``gt_sampling``; mvfan.data.gt_sampling). Off in the paper's
+            recipe: Doppler is relative to the ego motion of the frame it was measured in.
+        gt_sampling_classes: the classes pasted; each must be in ``data.classes`` when
+            ``gt_sampling`` is on.
+        gt_sampling_num: target number of objects of each of those classes per frame: a frame with
+            ``n`` gets up to ``gt_sampling_num - n`` pasted (fewer where they would overlap a box).
+        gt_sampling_min_points: objects with fewer points inside their box stay out of the database.
+        gt_sampling_prob: probability of sampling a frame at all, in [0, 1].
     """
 
     flip_y_prob: float = 0.5
     scale_range: Tuple[float, float] = (0.95, 1.05)
     shuffle_points: bool = True
+    gt_sampling: bool = False
+    gt_sampling_classes: Tuple[str, ...] = ("Car",)
+    gt_sampling_num: int = 15
+    gt_sampling_min_points: int = 5
+    gt_sampling_prob: float = 1.0
 
     def __post_init__(self) -> None:
-        if not 0.0 <= self.flip_y_prob <= 1.0:
-            raise FieldError("flip_y_prob", f"must be in [0, 1], got {self.flip_y_prob}")
+        for key in ("flip_y_prob", "gt_sampling_prob"):
+            if not 0.0 <= getattr(self, key) <= 1.0:
+                raise FieldError(key, f"must be in [0, 1], got {getattr(self, key)}")
         lo, hi = self.scale_range
         if not 0.0 < lo <= hi:
             raise FieldError("scale_range", f"needs 0 < lo <= hi, got {list(self.scale_range)}")
+        if not self.gt_sampling_classes:
+            raise FieldError("gt_sampling_classes", "needs at least one class")
+        _check_unique("gt_sampling_classes", self.gt_sampling_classes)
+        if self.gt_sampling_num < 1:
+            raise FieldError("gt_sampling_num", f"must be >= 1, got {self.gt_sampling_num}")
+        if self.gt_sampling_min_points < 0:
+            raise FieldError("gt_sampling_min_points", f"must be >= 0, got {self.gt_sampling_min_points}")
 
 
 @dataclass(frozen=True)
@@ -329,6 +351,10 @@ class Config:
             for key in ("anchor_sizes_m", "anchor_z_m", "matched_iou", "unmatched_iou"):
                 if len(getattr(self.model, key)) != n:
                     raise FieldError(f"model.{key}", f"needs one entry per class of data.classes {list(self.data.classes)}, got {len(getattr(self.model, key))}")
+        if self.augment.gt_sampling:
+            missing = [c for c in self.augment.gt_sampling_classes if c not in self.data.classes]
+            if missing:
+                raise FieldError("augment.gt_sampling_classes", f"{missing} not in data.classes {list(self.data.classes)}")
         if self.train.eval_protocol:
             try:
                 resolve_protocol(self.data.dataset, self.train.eval_protocol)

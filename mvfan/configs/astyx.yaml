@@ -41,3 +41,15 @@ augment:
   scale_range: [0.95, 1.05]
   # Shuffle the order of each frame's points.
   shuffle_points: true
+  # Ground-truth database sampling (OpenPCDet's gt_sampling): off, as in the paper, which trains with flip and
+  # scaling only (Doppler is relative to the ego motion of the frame it was measured in). When on, objects of
+  # other training frames are pasted where they were recorded until a frame holds gt_sampling_num of each class.
+  gt_sampling: false
+  # Classes pasted (must be in data.classes when gt_sampling is on).
+  gt_sampling_classes: [Car]
+  # Target objects of each pasted class per frame; candidates overlapping a box (BEV IoU > 0) are dropped.
+  gt_sampling_num: 15
+  # Objects with fewer points inside their box stay out of the database.
+  gt_sampling_min_points: 5
+  # Probability of sampling a frame at all.
+  gt_sampling_prob: 1.0

@@ -7,8 +7,11 @@ again and again. Random choices come only from the ``rng`` argument, so a seeded
 gives the same result every time.
 
 The augmentations are the paper's (DESIGN.md section 7): a mirror about the x axis and a
-global scaling. There is no rotation, translation or ground-truth sampling: the Doppler
-columns are radial velocities relative to the ego car, which those would corrupt.
+global scaling. There is no rotation or translation: the Doppler columns are radial
+velocities relative to the ego car, which those would corrupt. Ground-truth sampling
+(:mod:`mvfan.data.gt_sampling`, OpenPCDet's ``gt_sampling``) is an option, off in every
+built-in config; it pastes objects where they were recorded, so their points keep the line
+of sight and radial velocity they were measured with, and it runs first in the pipeline.
 
 Point columns are looked up by name in ``frame.feature_names``; ``x, y, z`` are always
 the first three. Every other column (``rcs``, ``v_r``, ``v_r_comp``, ``time``, ``mag``) is
@@ -22,7 +25,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable, Sequence, Tuple
+from typing import Callable, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -205,16 +208,20 @@ def build_train_transforms(
     flip_y_prob: float = 0.5,
     scale_range: Sequence[float] = (0.95, 1.05),
     shuffle_points: bool = True,
+    gt_sampling: Optional[TransformFn] = None,
 ) -> Compose:
-    """The training pipeline: flip, scale, crop, then shuffle.
+    """The training pipeline: ground-truth sampling (when given), flip, scale, crop, then shuffle.
 
-    The crop comes after the augmentations (as in OpenPCDet) because scaling moves points
-    and boxes across the range's edges; cropping last guarantees that what the model sees
-    lies inside the grid. The shuffle comes last so that it permutes only kept points.
+    Ground-truth sampling (a :class:`mvfan.data.gt_sampling.GtSampling`) comes first, as in
+    OpenPCDet: it pastes objects where they were recorded, before any flip or scaling. The crop
+    comes after the augmentations (as in OpenPCDet) because scaling moves points and boxes across
+    the range's edges; cropping last guarantees that what the model sees lies inside the grid.
+    The shuffle comes last so that it permutes only kept points.
     """
     if len(scale_range) != 2:
         raise ValueError(f"scale_range needs 2 values (low, high), got {tuple(scale_range)}")
-    transforms = [
+    transforms = [] if gt_sampling is None else [gt_sampling]
+    transforms += [
         RandomFlipY(prob=float(flip_y_prob)),
         GlobalScale(low=float(scale_range[0]), high=float(scale_range[1])),
         RangeCrop(point_range_m=tuple(point_range_m)),

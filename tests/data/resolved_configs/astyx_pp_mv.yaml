@@ -18,6 +18,11 @@ augment:
   flip_y_prob: 0.5
   scale_range: [0.95, 1.05]
   shuffle_points: true
+  gt_sampling: false
+  gt_sampling_classes: [Car]
+  gt_sampling_num: 15
+  gt_sampling_min_points: 5
+  gt_sampling_prob: 1.0
 model:
   multi_view: true
   positional_map: true
