@@ -28,6 +28,14 @@ model:
   weight_loc: 2.0
   weight_dir: 0.2
   weight_dir_cls: 0.2
+  # The baseline's details (docs/results.md measures each): the yaw's sine residual in L_loc (true,
+  # OpenPCDet) or a separate L_dir weighted weight_dir (false, Eq. loss_total read literally); losses
+  # divided by the batch's positives (batch) or each frame's (frame, OpenPCDet); the PFN BatchNorm over the
+  # kept points (points) or every padded slot (slots, OpenPCDet); BEV decoration with z - centre_z (OpenPCDet).
+  yaw_in_loc: false
+  loss_normalize: batch
+  pfn_norm: points
+  pfn_z_centre: false
   # Decoding: score threshold, rotated NMS (BEV IoU, per class), boxes kept before / after NMS.
   score_threshold: 0.1
   nms_iou_threshold: 0.01

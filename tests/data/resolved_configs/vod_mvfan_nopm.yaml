@@ -56,6 +56,10 @@ model:
   weight_loc: 2.0
   weight_dir: 0.2
   weight_dir_cls: 0.2
+  yaw_in_loc: false
+  loss_normalize: batch
+  pfn_norm: points
+  pfn_z_centre: false
   score_threshold: 0.1
   nms_iou_threshold: 0.01
   nms_pre_max: 1000
