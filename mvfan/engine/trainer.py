@@ -39,6 +39,7 @@ from tqdm import tqdm
 from mvfan.config import Config, config_to_dict, dump_config
 from mvfan.data.build import build_checked_dataset
 from mvfan.data.collate import collate
+from mvfan.data.gt_sampling import GtSampling
 from mvfan.engine import checkpoint as ckpt
 from mvfan.engine.distributed import DistContext, all_gather_objects, mean_over_ranks, setup, teardown
 from mvfan.engine.inference import predict_dataset
@@ -222,6 +223,9 @@ class Trainer:
                                for kind, (_, check) in zip(("train", "val"), built)}
         for ds, check in built:
             lines = [check.format_skipped() if check.has_errors else None, check.format_warnings()]
+            sampling = [t for t in getattr(ds.transforms, "transforms", ()) if isinstance(t, GtSampling)]
+            lines += [f"ground-truth sampling from {s.database.summary()} of split {check.split!r}, "
+                      f"up to {s.num_per_scene} a frame" for s in sampling]
             for line in filter(None, lines if ctx.is_main else []):
                 print(f"mvfan train: {line}", file=sys.stderr)
             if len(ds) == 0:
