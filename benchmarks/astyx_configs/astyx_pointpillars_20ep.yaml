@@ -1,0 +1,17 @@
+# astyx_pointpillars with a 20-epoch one-cycle schedule on dev_train, validated every 2 epochs on dev_val
+# (docs/results.md, "Twenty epochs"): the paper's recipe otherwise, at the batch and precision of the 2-epoch runs.
+# The baseline's details as the built-in config has them. data.root is left empty: pass --data-root.
+base: astyx_pointpillars
+
+data:
+  # The development split of docs/results.md.
+  train_split: dev_train
+  val_split: dev_val
+
+train:
+  # 20 of the paper's 80 epochs: what one sitting of the 2-core CPU allows.
+  epochs: 20
+  batch_size: 4
+  precision: bf16
+  eval_every_epochs: 2
+  precise_bn_batches: 4
