@@ -1,6 +1,6 @@
 """Astyx real-data benchmark: train a config on one split, score it on another with the Astyx protocol.
 
-Two subcommands:
+Three subcommands:
 
 ``train`` trains ``--config`` once per seed with `mvfan train` (one run folder per seed, resumable:
 running the same command again continues an interrupted run and skips a finished one), then runs
@@ -19,6 +19,11 @@ checkpoint (when the checkpoint is still there) by running the same ``train`` co
 
 ``report`` combines several ``--out`` folders (one per variant) into one markdown table beside the
 paper's Table 2, with mean and min-max over seeds, and one figure of all learning curves.
+A folder given as ``LABEL=FOLDER`` is named LABEL in the table (else by its ablation switches).
+
+``curves`` plots the in-run validations of run folders (``seed_S/``, finished or still training) per
+epoch: moderate 3D and BEV AP, R11 and R40, with the paper's Table 2 as reference lines, and prints
+the points as a table.
 
 The data root and split names are arguments, so the same commands run the standard split of the
 full release (``--train-split train --eval-split val``). Examples (docs/results.md has the runs)::
@@ -29,6 +34,7 @@ full release (``--train-split train --eval-split val``). Examples (docs/results.
         --set train.batch_size=4 --threads 1 --out runs/astyx/pointpillars
     python benchmarks/astyx.py report runs/astyx/pointpillars runs/astyx/pp_mv runs/astyx/pp_fa runs/astyx/mvfan \\
         --markdown runs/astyx/table.md --plot runs/astyx/curves.png
+    python benchmarks/astyx.py curves 20ep=runs/astyx/pp_20ep/seed_0 2ep=runs/astyx/pointpillars/seed_0 --plot curves.png
 """
 
 from __future__ import annotations
@@ -41,7 +47,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence, Tuple
 
 from mvfan.config import load_config
 from mvfan.engine.logging import read_metrics
@@ -189,7 +195,8 @@ def train_seed(args: argparse.Namespace, seed: int, env: Dict[str, str]) -> dict
         "final_in_run_moderate_3d_r11": float(val_rec[-1]["value"]),
         "in_run_protocol": val_rec[-1].get("protocol", "astyx"),
         "curve": [{"step": r["step"], "epoch": r["epoch"], "time_s": r["time_s"],
-                   **{f"{lv}_{k}_r11": v["r11"] for k, levels in _figures(r["metrics"], ("r11",)).items() for lv, v in levels.items()}}
+                   **{f"{lv}_{k}_{rc}": v[rc] for k, levels in _figures(r["metrics"]).items() for lv, v in levels.items()
+                      for rc in ("r11", "r40")}}
                   for r in val_rec],
         "loss": [{"step": r["step"], "total": (r.get("loss") or {}).get("total"),
                   **{f"loss_{k}": v for k, v in (r.get("loss") or {}).items() if k != "total"}} for r in train_rec],
@@ -235,15 +242,25 @@ def cmd_train(args: argparse.Namespace) -> None:
 # ---------------------------------------------------------------------------------------- report
 
 
+def _labelled(out: str) -> Tuple[Optional[str], Path]:
+    """``LABEL=FOLDER`` or ``FOLDER``: the label (None: named by its switches) and the folder."""
+    label, sep, folder = out.partition("=")
+    return (label, Path(folder)) if sep and label and not Path(out).exists() else (None, Path(out))
+
+
 def load_results(out: str) -> List[dict]:
-    results = [json.loads(p.read_text(encoding="utf-8")) for p in sorted(Path(out).glob("seed_*/result.json"))]
+    label, folder = _labelled(out)
+    results = [json.loads(p.read_text(encoding="utf-8")) for p in sorted(folder.glob("seed_*/result.json"))]
     if not results:
-        raise BenchError(f"{out}: no seed_*/result.json; run `astyx.py train --out {out}` first")
+        raise BenchError(f"{folder}: no seed_*/result.json; run `astyx.py train --out {folder}` first")
+    if label:
+        for r in results:
+            r["label"] = label
     return results
 
 
 def variant_name(result: dict) -> str:
-    return VARIANT_NAMES.get(tuple(result["switches"]), result["config"])
+    return result.get("label") or VARIANT_NAMES.get(tuple(result["switches"]), result["config"])
 
 
 def _mean_spread(values: List[float]) -> str:
@@ -362,6 +379,66 @@ def plot_curves(groups: List[List[dict]], path: Path) -> None:
     plt.close(fig)
 
 
+CURVE_PANELS = (("3d", "r11"), ("bev", "r11"), ("3d", "r40"), ("bev", "r40"))
+
+
+def read_curve(run: Path) -> List[dict]:
+    """The in-run validations of a run folder (finished or not), from its metrics.jsonl: epoch, step, time and
+    the moderate 3D / BEV AP|R11 and R40 under the protocol it validated with."""
+    path = run / "metrics.jsonl"
+    if not path.is_file():
+        raise BenchError(f"{run}: no metrics.jsonl; give a run folder (the seed_S/ of `astyx.py train`, or `mvfan train --out`)")
+    curve = []
+    for r in read_metrics(path):
+        if r.get("kind") != "val":
+            continue
+        fig = _figures(r["metrics"])
+        curve.append({"epoch": r["epoch"], "step": r["step"], "time_s": r["time_s"], "protocol": r.get("protocol", "astyx"),
+                      **{f"{k}_{rc}": fig[k]["moderate"][rc] for k, rc in CURVE_PANELS}})
+    return curve
+
+
+def write_curves(runs: Sequence[str], plot: Path, markdown: Optional[Path] = None) -> str:
+    """Learning curves (moderate 3D and BEV, R11 and R40) of several run folders, with the paper's Table 2 as lines."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curves = []
+    for item in runs:
+        label, folder = _labelled(item)
+        curves.append((label or folder.name, folder, read_curve(folder)))
+    lines = ["| run | epoch | step | 3D R11 | BEV R11 | 3D R40 | BEV R40 | hours |", "|---|---|---|---|---|---|---|---|"]
+    for label, _, curve in curves:
+        lines += [f"| {label} | {c['epoch']} | {c['step']} | " + " | ".join(f"{c[f'{k}_{rc}']:.2f}" for k, rc in CURVE_PANELS)
+                  + f" | {c['time_s'] / 3600:.2f} |" for c in curve]
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7.5), sharex=True)
+    for (kind, recall), ax in zip(CURVE_PANELS, axes.flat):
+        for i, (label, _, curve) in enumerate(curves):
+            ax.plot([c["epoch"] for c in curve], [c[f"{kind}_{recall}"] for c in curve], marker="o", ms=3, color=f"C{i}", label=label)
+        if recall == "r11":  # the paper gives AP|R11 only, by the RPFA-Net pipeline
+            for j, (name, paper) in enumerate(PAPER.items()):
+                ax.axhline(paper[kind][1], color="0.4", ls="--" if j == 0 else ":", lw=1,
+                           label=f"{name}, paper (RPFA-Net pipeline)")
+        ax.set(title=f"moderate {kind.upper()} AP|{recall.upper()} (%), dev_val", ylabel="AP (%)")
+        ax.grid(alpha=0.3)
+    for ax in axes[1]:
+        ax.set_xlabel("epoch")
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(plot, dpi=110)
+    plt.close(fig)
+    text = "\n".join(lines) + "\n"
+    if markdown is not None:
+        markdown.write_text(text, encoding="utf-8")
+    return text
+
+
+def cmd_curves(args: argparse.Namespace) -> None:
+    print(write_curves(args.runs, Path(args.plot), Path(args.markdown) if args.markdown else None))
+
+
 def cmd_report(args: argparse.Namespace) -> None:
     text = write_report(args.outs, Path(args.markdown) if args.markdown else None, Path(args.plot) if args.plot else None,
                         per_seed=args.per_seed)
@@ -386,11 +463,16 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     t.add_argument("--out", required=True, help="folder of this variant's runs (seed_S/ each)")
     t.set_defaults(func=cmd_train)
     r = sub.add_parser("report", help="one table (and figure) of several variants' folders, beside the paper's Table 2")
-    r.add_argument("outs", nargs="+", help="--out folders of `astyx.py train`")
+    r.add_argument("outs", nargs="+", metavar="[LABEL=]OUT", help="--out folders of `astyx.py train`; LABEL= names a row")
     r.add_argument("--markdown", default=None, help="also write the table to this file")
     r.add_argument("--plot", default=None, help="write the learning curves to this PNG")
     r.add_argument("--per-seed", action="store_true", help="one row per seed as well")
     r.set_defaults(func=cmd_report)
+    c = sub.add_parser("curves", help="learning curves of run folders (finished or still training) from their in-run validations")
+    c.add_argument("runs", nargs="+", metavar="[LABEL=]RUN_DIR", help="run folders (seed_S/ of `astyx.py train`, or `mvfan train --out`)")
+    c.add_argument("--plot", required=True, help="the PNG to write: moderate 3D and BEV AP, R11 and R40, per epoch")
+    c.add_argument("--markdown", default=None, help="also write the table of validation points to this file")
+    c.set_defaults(func=cmd_curves)
     args = parser.parse_args(argv)
     try:
         args.func(args)

@@ -101,6 +101,29 @@ def test_verdict_needs_ranges_that_do_not_overlap():
     assert bench.verdict(better, pp).startswith("not beyond the seed spread")
 
 
+def test_labels_name_rows_and_curves_read_runs_in_progress(tmp_path):
+    write_variant(tmp_path / "pp", [False, False, False], [10.0], "astyx_pointpillars")
+    write_variant(tmp_path / "pp2", [False, False, False], [12.0], "astyx_pointpillars")
+    proc = run_script("report", "literal=pp", "openpcdet=pp2", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "| literal | 0 | 15.00 | 10.00 |" in proc.stdout and "| openpcdet | 0 | 17.00 | 12.00 |" in proc.stdout
+    run = tmp_path / "run"
+    run.mkdir()
+    figures = {lv: {"Car": {"3d": {"r11": 2.0 * i, "r40": 1.0 * i}, "bev": {"r11": 3.0 * i, "r40": 2.5 * i}}}
+               for i, lv in enumerate(("easy", "moderate", "hard"), start=1)}
+    records = [{"kind": "train", "step": 5, "loss": {"total": 1.0}},
+               {"kind": "val", "step": 88, "epoch": 2, "metrics": figures, "time_s": 1800.0},
+               {"kind": "val", "step": 176, "epoch": 4, "metrics": figures, "time_s": 3600.0}]
+    (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    png = tmp_path / "c.png"
+    proc = run_script("curves", "a=run", "--plot", str(png), "--markdown", str(tmp_path / "c.md"), cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "| a | 4 | 176 | 4.00 | 6.00 | 2.00 | 5.00 | 1.00 |" in proc.stdout  # moderate: 3D R11, BEV R11, 3D R40, BEV R40
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    proc = run_script("curves", "pp", "--plot", str(png), cwd=tmp_path)
+    assert proc.returncode == 2 and "no metrics.jsonl" in proc.stderr
+
+
 def test_report_of_a_folder_without_results_names_it(tmp_path):
     (tmp_path / "empty").mkdir()
     proc = run_script("report", str(tmp_path / "empty"), cwd=tmp_path)
