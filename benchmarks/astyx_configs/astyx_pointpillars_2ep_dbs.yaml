@@ -1,6 +1,6 @@
 # astyx_pointpillars_2ep.yaml with ground-truth database sampling on (augment.gt_sampling, docs/config.md): up to
 # 15 cars per frame pasted from other dev_train frames where they were recorded, as OpenPCDet's Astyx configs train.
-# Not trained yet: docs/results.md has no result of it. data.root is left empty: pass --data-root.
+# docs/results.md has its result ("The baseline's details, measured"). data.root is left empty: pass --data-root.
 base: astyx_pointpillars
 
 data:
