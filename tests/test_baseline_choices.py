@@ -109,6 +109,30 @@ def test_slot_norm_in_the_precise_bn_recompute():
         torch.testing.assert_close(getattr(ours.layer.norm, name), getattr(ref.layer.norm, name), rtol=1e-9, atol=1e-12)
 
 
+def test_slot_norm_statistics_under_bf16_autocast_count_every_empty_slot():
+    """Under bf16 autocast the statistics are float32 sums of the bf16 Linear outputs over all P * M slots.
+
+    The reference is a float32 BatchNorm1d over the padded tensor of those same bf16 outputs: the two
+    differ only by float32 summation order (relative 1e-5 is hundreds of float32 ulps of sums of a
+    few thousand terms), while a count of empty slots rounded to bf16 would be off by up to 2^-9.
+    """
+    m = 10
+    xyz, offsets = _points(3, frames=(900, 700))
+    fine = GridSpec(lower=(0.0, -2.0, -3.0), upper=(4.0, 2.0, 2.0), cell_size=(0.1, 0.1, 5.0))  # most pillars short
+    pillars = pillarize(xyz.float(), offsets, fine, max_points_per_pillar=m)
+    decorated = decorate_bev(xyz.float(), xyz.float(), pillars)
+    ours = PillarFeatureNet(8, 16, norm="slots", max_points_per_pillar=m)
+    ours.layer.norm.momentum = 1.0  # running statistics = this batch's
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        ours(decorated, pillars)
+        rows = ours.layer.linear(decorated[pillars.point_keep]).float()  # (K, 16), bf16-rounded
+    empty = pillars.num_pillars * m - rows.shape[0]
+    assert empty > 256  # more than bf16 represents exactly beyond 256 with its 8 bits
+    padded = torch.cat([rows, rows.new_zeros(empty, rows.shape[1])])
+    torch.testing.assert_close(ours.layer.norm.running_mean, padded.mean(0), rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(ours.layer.norm.running_var, padded.var(0, unbiased=True), rtol=1e-5, atol=1e-7)
+
+
 def test_bev_decoration_with_z_centre():
     xyz, offsets = _points()
     pillars = pillarize(xyz, offsets, GRID, max_points_per_pillar=10)

@@ -138,7 +138,8 @@ class PillarFeatureNet(nn.Module):
         # One zero row stands for every empty slot in the output; all of them enter the statistics.
         slots = torch.cat([x, x.new_zeros(1, x.shape[1])]) if empty else x  # (K [+ 1], C_out)
         if self.training and empty > 1:
-            weight = torch.ones(slots.shape[0], 1, dtype=slots.dtype, device=slots.device)
+            # In float32 at least: a bf16 weight would round the count of empty slots (to 8 bits).
+            weight = torch.ones(slots.shape[0], 1, dtype=torch.promote_types(slots.dtype, torch.float32), device=slots.device)
             weight[-1] = empty
             y = F.relu(_weighted_batch_norm(self.layer.norm, slots, weight, k + empty))
         else:
@@ -160,7 +161,7 @@ def _weighted_batch_norm(norm: nn.BatchNorm1d, x: Tensor, weight: Tensor, n: int
     """
     dtype = x.dtype
     work = torch.promote_types(dtype, torch.float32)  # statistics in float32 at least, also under bf16 autocast
-    x, weight = x.to(work), weight.to(work)
+    x, weight = x.to(work), weight.to(work)  # the caller's weight is float32 or wider: this does not round it
     mean = (x * weight).sum(0) / n  # (C,)
     var = ((x - mean).square() * weight).sum(0) / n  # (C,)
     if norm.track_running_stats:
