@@ -1,7 +1,7 @@
 """Write tests/data/resolved_configs/NAME.yaml: the resolved form of each config the project ships.
 
 NAME is a built-in config (mvfan/configs/NAME.yaml) or benchmarks/astyx_configs/NAME.yaml (the configs
-docs/results.md was trained with, and astyx_pointpillars_2ep_dbs, not trained there). tests/test_builtin_configs.py compares each, field by field, with
+docs/results.md was trained with). tests/test_builtin_configs.py compares each, field by field, with
 these files, so that a change to a YAML file that changes what a shipped config resolves to fails a
 test. When a change is meant (a new field, a new default), regenerate only what it is meant to change:
 
