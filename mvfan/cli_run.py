@@ -242,10 +242,9 @@ def add_export(sub: argparse._SubParsersAction) -> None:
 
 
 def run_export(args: argparse.Namespace) -> int:
-    from mvfan.engine.checkpoint import export_weights, load_checkpoint
+    from mvfan.engine.checkpoint import export_weights
 
-    path = export_weights(args.checkpoint, args.out, overwrite=args.overwrite)
-    src = load_checkpoint(args.checkpoint)
+    path, src = export_weights(args.checkpoint, args.out, overwrite=args.overwrite)
     where = f"step {src['step']}, epoch {src['epoch']}" if "step" in src and "epoch" in src else "no training position recorded"
     print(f"mvfan export: wrote {path} ({path.stat().st_size / 1e6:.1f} MB), the weights and config of {args.checkpoint} ({where})")
     return 0

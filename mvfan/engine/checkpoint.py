@@ -155,11 +155,14 @@ def load_model(path: PathLike, device: Any = "cpu") -> Tuple[torch.nn.Module, Co
     return model.to(device).eval(), cfg, state
 
 
-def export_weights(src: PathLike, dst: PathLike, *, overwrite: bool = False) -> Path:
+def export_weights(src: PathLike, dst: PathLike, *, overwrite: bool = False) -> Tuple[Path, Dict[str, Any]]:
     """Write the model state and resolved config of checkpoint ``src`` alone to ``dst`` (a file to share).
 
     The result has the checkpoint header, ``config`` and ``model`` and nothing else (no optimizer,
     RNG, metrics or run history); :func:`load_model` and every inference command read it.
+
+    Returns:
+        ``(dst, state)``: the file written and the checkpoint dict read from ``src``.
 
     Raises:
         CheckpointError: ``src`` is not a readable checkpoint, its weights do not fit its config, or
@@ -176,7 +179,7 @@ def export_weights(src: PathLike, dst: PathLike, *, overwrite: bool = False) -> 
         build_model(cfg).load_state_dict(state["model"])
     except RuntimeError as err:
         raise CheckpointError(f"{src}: the weights do not fit the model of its stored config: {str(err).splitlines()[0]}") from None
-    return save_checkpoint(dst, {"config": state["config"], "model": state["model"]})
+    return save_checkpoint(dst, {"config": state["config"], "model": state["model"]}), state
 
 
 def model_state(model: torch.nn.Module) -> Dict[str, torch.Tensor]:
