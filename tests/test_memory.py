@@ -50,3 +50,55 @@ def test_blocks_above_the_mmap_threshold_come_from_the_heap():
 
     assert mapped_mb({}) < 50
     assert mapped_mb({"MVFAN_MALLOC": "default"}) >= 100
+
+
+FORKED = """
+import multiprocessing as mp, sys, torch
+from mvfan.engine.memory import release_inherited_memory, retain_freed_memory
+assert retain_freed_memory()
+def anon_mb():
+    with open("/proc/self/smaps_rollup") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("Anonymous:")) // 1024
+def worker(release, ready, q):
+    if release:
+        release_inherited_memory()
+    q.put(anon_mb())
+    ready.wait()
+    q.put(anon_mb())
+xs = [torch.ones(16 * 2**20) for _ in range(8)]  # 512 MB in the heap, then freed: kept for reuse
+del xs
+ctx = mp.get_context("fork")
+ready, q = ctx.Event(), ctx.Queue()
+p = ctx.Process(target=worker, args=(sys.argv[1] == "1", ready, q))
+p.start()
+q.get()
+for _ in range(2):  # the parent's next steps rewrite its freed blocks
+    ys = [torch.empty(16 * 2**20).fill_(2.0) for _ in range(8)]
+    del ys
+ready.set()
+print(q.get())
+p.join()
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc", reason="glibc only")
+def test_a_forked_worker_gives_back_the_parents_freed_heap():
+    # Without the release the worker keeps every page of the parent's 512 MB of freed blocks mapped:
+    # shared at first, its own copy as soon as the parent writes the page again. With it, the worker
+    # maps only the memory the interpreter and torch themselves hold (about 100-200 MB).
+    def worker_anon_mb(release):
+        env = {k: v for k, v in os.environ.items() if k != "MVFAN_MALLOC"}
+        out = subprocess.run([sys.executable, "-c", FORKED, release], capture_output=True, text=True, env=env, check=True)
+        return int(out.stdout)
+
+    kept, released = worker_anon_mb("0"), worker_anon_mb("1")
+    assert kept >= 512
+    assert released <= kept - 400
+
+
+def test_mvfans_loaders_release_in_their_workers():
+    from mvfan.engine.inference import _batches
+    from mvfan.engine.memory import release_inherited_memory
+
+    assert _batches(list(range(4)), [0, 1, 2, 3], 2, num_workers=1).worker_init_fn is release_inherited_memory
+    assert _batches(list(range(4)), [0, 1, 2, 3], 2, num_workers=0).worker_init_fn is None

@@ -13,6 +13,7 @@ from mvfan.data.dataset import RadarDataset
 from mvfan.data.vod import VodDataset
 from mvfan.engine.distributed import DistContext, all_gather_objects
 from mvfan.engine.kernels import KernelPlan
+from mvfan.engine.memory import release_inherited_memory
 from mvfan.engine.precision import autocast
 from mvfan.errors import PathLike
 from mvfan.eval.detection_files import write_astyx_detections, write_vod_detections
@@ -24,7 +25,8 @@ __all__ = ["predict_dataset", "write_detection_files"]
 
 def _batches(dataset: RadarDataset, indices: Sequence[int], batch_size: int, num_workers: int):
     chunks = [list(indices[i : i + batch_size]) for i in range(0, len(indices), batch_size)]
-    return torch.utils.data.DataLoader(dataset, batch_sampler=chunks, collate_fn=collate, num_workers=num_workers)
+    return torch.utils.data.DataLoader(dataset, batch_sampler=chunks, collate_fn=collate, num_workers=num_workers,
+                                       worker_init_fn=release_inherited_memory if num_workers else None)
 
 
 @torch.no_grad()

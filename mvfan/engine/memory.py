@@ -18,6 +18,14 @@ the top of the heap.
 ``mvfan`` applies it to the commands that run models (train, predict, evaluate, visualize, demo,
 bench); library users can call :func:`retain_freed_memory` themselves. Set ``MVFAN_MALLOC=default``
 to keep glibc's defaults. Elsewhere than Linux with glibc it does nothing.
+
+A forked DataLoader worker inherits that heap, freed blocks included, shared copy-on-write with the
+parent. The parent rewrites its freed blocks at every step, and each write to a shared page leaves
+the old copy to the worker: within an epoch the worker held a private copy of the whole heap
+(MVFAN at batch 4: 8.85 GB of the parent's 8.92 GB, doubling the run's memory; docs/results.md,
+"Where the runs stand"). :func:`release_inherited_memory`, the ``worker_init_fn`` of mvfan's loaders,
+hands the free pages back in the worker right after the fork (``malloc_trim(0)``), so that only the
+live data stays shared.
 """
 
 from __future__ import annotations
@@ -28,7 +36,7 @@ import os
 import platform
 import sys
 
-__all__ = ["retain_freed_memory"]
+__all__ = ["release_inherited_memory", "retain_freed_memory"]
 
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
@@ -38,6 +46,15 @@ _TRIM_THRESHOLD = 1 << 30
 _applied = False
 
 
+def _libc():
+    if not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc":
+        return None
+    try:
+        return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+    except OSError:
+        return None
+
+
 def retain_freed_memory() -> bool:
     """Tune glibc's malloc as described in the module docstring; returns whether it was applied."""
     global _applied
@@ -45,14 +62,27 @@ def retain_freed_memory() -> bool:
         return True
     if os.environ.get("MVFAN_MALLOC", "").lower() == "default":
         return False
-    if not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc":
-        return False
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):
+    libc = _libc()
+    mallopt = getattr(libc, "mallopt", None)
+    if mallopt is None:
         return False
     mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
     _applied = (mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD) == 1 and mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD) == 1
                 and mallopt(_M_MMAP_MAX, 0) == 1)
     return _applied
+
+
+def release_inherited_memory(worker_id: int = 0) -> bool:
+    """Give the free heap pages of this process back to the system (glibc's ``malloc_trim(0)``).
+
+    The ``worker_init_fn`` of mvfan's DataLoaders: in a freshly forked worker it drops the parent's
+    freed blocks from the worker's address space, so that the parent's later writes to them copy
+    nothing (module docstring). Live data, the dataset included, stays shared. Returns whether it
+    ran (Linux with glibc only); ``worker_id`` is DataLoader's argument and unused.
+    """
+    trim = getattr(_libc(), "malloc_trim", None)
+    if trim is None:
+        return False
+    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
+    trim(0)
+    return True

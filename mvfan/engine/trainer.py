@@ -46,6 +46,7 @@ from mvfan.engine.inference import predict_dataset
 from mvfan.engine.logging import MetricsLogger
 from mvfan.engine.kernels import KernelPlan, apply_plan, choose_plan
 from mvfan.engine.machine import describe
+from mvfan.engine.memory import release_inherited_memory
 from mvfan.engine.precision import autocast, check_precision, make_grad_scaler, resolve_precision
 from mvfan.engine.runtime import NonFiniteSteps, StopFlag, deterministic_on_cpu, kill_point, snapshot_batchnorm
 from mvfan.engine.sampler import TrainBatchSampler, steps_per_epoch
@@ -297,7 +298,8 @@ class Trainer:
         sampler = TrainBatchSampler(len(self.train_ds), t.batch_size, self.micro, seed=t.seed, epoch=epoch,
                                     rank=rank, world_size=world, start_step=start_step)
         return torch.utils.data.DataLoader(self.train_ds, batch_sampler=sampler, collate_fn=collate,
-                                           num_workers=self.num_workers, pin_memory=self.device.type == "cuda")
+                                           num_workers=self.num_workers, pin_memory=self.device.type == "cuda",
+                                           worker_init_fn=release_inherited_memory if self.num_workers else None)
 
     def train_step(self, micro_batches: List[Any]) -> Dict[str, float]:
         """One optimizer step over this rank's micro-batches; returns the losses averaged over ranks."""
