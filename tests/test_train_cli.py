@@ -164,6 +164,20 @@ def test_killed_and_interrupted_runs_resume_to_the_uninterrupted_parameters(vod_
         assert losses(run) == losses(reference)
 
 
+def test_loader_workers_change_nothing_the_run_computes(vod_sim, tmp_path):
+    # Forked DataLoader workers (training and validation) release the heap they inherit
+    # (mvfan.engine.memory.release_inherited_memory); the batches, and so the run, stay the same.
+    runs = {}
+    for workers in (0, 1):
+        run = tmp_path / f"workers_{workers}"
+        run_mvfan("train", "--config", "vod_mvfan", "--data-root", str(vod_sim), "--out", str(run),
+                  *set_args(TINY + [f"train.num_workers={workers}"]), "--epochs", "1", "--no-progress")
+        runs[workers] = (_params(run)[1], [(r["kind"], r["step"], r.get("loss"), r.get("value")) for r in read_metrics(run / "metrics.jsonl")])
+    (ref_model, ref_log), (model, log) = runs[0], runs[1]
+    assert log == ref_log and any(kind == "val" for kind, *_ in log)
+    assert all(torch.equal(value, model[key]) for key, value in ref_model.items())
+
+
 def test_demo_runs_end_to_end_at_a_small_size(tmp_path, capsys):
     out = tmp_path / "demo"
     assert main(["demo", "--out", str(out), "--frames", "24", "--max-steps", "3", "--no-progress"]) == 0
