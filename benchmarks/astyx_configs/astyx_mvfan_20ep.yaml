@@ -10,7 +10,7 @@ data:
   val_split: dev_val
 
 train:
-  # 20 of the paper's 80 epochs: about 2 h at two threads on the AMX CPU, more on others; resumable (--resume).
+  # 20 of the paper's 80 epochs: 2.5 h at two threads on the AMX CPU (measured), more on others; resumable (--resume).
   epochs: 20
   batch_size: 4
   eval_every_epochs: 2
