@@ -54,6 +54,13 @@ class DataConfig:
         camera_view_filter: VoD: keep only points that project into the camera image.
         feature_norm: column -> ``(mean, std)``; the column is replaced by ``(v - mean) / std``.
             Keys must be in ``point_features``; std > 0. Columns not named stay unnormalised.
+            The radar-assisted features R are read from the normalised columns, so the radar
+            maps of the backbone are normalised with them.
+        feature_norm_from_train: columns whose ``(mean, std)`` `mvfan train` measures over the
+            training split's points in range (not augmented) when a run starts; the run's resolved
+            config (its config.yaml and checkpoints) holds the measured values in ``feature_norm`` and
+            this list empty, so a checkpoint carries its normalisation. Keys must be in
+            ``point_features`` and not in ``feature_norm``.
     """
 
     dataset: Literal["vod", "astyx"]
@@ -67,6 +74,7 @@ class DataConfig:
     val_split: str = "val"
     camera_view_filter: bool = False
     feature_norm: Dict[str, Tuple[float, float]] = field(default_factory=dict)
+    feature_norm_from_train: Tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.num_scans not in (1, 3, 5):
@@ -89,6 +97,12 @@ class DataConfig:
                 raise FieldError(f"feature_norm.{name}", f"not in point_features {list(self.point_features)}")
             if std <= 0:
                 raise FieldError(f"feature_norm.{name}", f"std must be positive, got {std}")
+        _check_unique("feature_norm_from_train", self.feature_norm_from_train)
+        for name in self.feature_norm_from_train:
+            if name not in self.point_features:
+                raise FieldError("feature_norm_from_train", f"{name!r} not in point_features {list(self.point_features)}")
+            if name in self.feature_norm:
+                raise FieldError("feature_norm_from_train", f"{name!r} is in feature_norm already (give it in one of the two)")
 
 
 @dataclass(frozen=True)
@@ -196,6 +210,11 @@ class ModelConfig:
         pfn_norm: BatchNorm statistics of the pillar feature nets over the kept ``"points"``, or over
             every ``"slots"`` of the padded pillars x max_points tensor, empty slots included (OpenPCDet).
         pfn_z_centre: decorate BEV points with ``z - centre_z`` as well as x and y (OpenPCDet's PillarVFE).
+        attention_logits: the logits of every attention map (the Positional Map and each radar assisted
+            block): ``"dot"``, ``q.k / sqrt(d)`` as the paper writes it (unbounded), or ``"cosine"``,
+            q and k L2-normalised times a learnable temperature bounded to [0.1, 10] (mvfan.model.attention).
+        pm_residual: the Positional Map's output ``F + gamma * (w @ F)`` with a learnable gamma starting
+            at 0, instead of the paper's ``M_0 = w @ F``.
         score_threshold, nms_iou_threshold, nms_pre_max, max_detections: decoding.
     """
 
@@ -229,6 +248,8 @@ class ModelConfig:
     loss_normalize: Literal["batch", "frame"] = "batch"
     pfn_norm: Literal["points", "slots"] = "points"
     pfn_z_centre: bool = False
+    attention_logits: Literal["dot", "cosine"] = "dot"
+    pm_residual: bool = False
     score_threshold: float = 0.1
     nms_iou_threshold: float = 0.01
     nms_pre_max: int = 1000
@@ -269,8 +290,12 @@ class TrainConfig:
         batch_size: frames per optimizer step, over all processes together.
         micro_batch_size: frames per forward / backward pass of one process; gradients of the
             micro-batches are averaged (gradient accumulation). 0: the whole per-process batch.
-        lr: peak learning rate of the one-cycle schedule (AdamW).
-        weight_decay: AdamW's decoupled weight decay.
+        optimizer: ``"adamw"``: AdamW with betas ``(momentum_range[1], 0.999)``, torch's defaults;
+            ``"adam_onecycle"``: OpenPCDet's ``adam_onecycle`` (Adam with decoupled weight decay on
+            every parameter, the same update as AdamW, with beta2 0.99). Both cycle beta1 over
+            ``momentum_range`` against the learning rate.
+        lr: peak learning rate of the one-cycle schedule.
+        weight_decay: the optimizer's decoupled weight decay.
         grad_clip_norm: clip the global gradient norm to this (0: no clipping).
         pct_start, div_factor, final_div_factor: the one-cycle shape: warm-up share, initial
             ``lr / div_factor``, final ``lr / div_factor / final_div_factor``.
@@ -299,12 +324,16 @@ class TrainConfig:
             instead of stopping with the list (frames without points or labels always take part).
         max_nonfinite_steps: stop the run (checkpoint saved) after this many optimizer steps in a
             row skipped for a non-finite loss or gradient (0: never stop).
+        diagnostics_frames: training frames (the first of the split, not augmented) on which every
+            ``log_every_steps`` the attention maps are measured (mvfan.engine.diagnostics); 0: no
+            attention probe (the gradient and update sizes per part are recorded all the same).
     """
 
     epochs: int = 80
     max_steps: int = 0
     batch_size: int = 8
     micro_batch_size: int = 0
+    optimizer: Literal["adamw", "adam_onecycle"] = "adamw"
     lr: float = 0.003
     weight_decay: float = 0.01
     grad_clip_norm: float = 10.0
@@ -324,13 +353,14 @@ class TrainConfig:
     eval_protocol: str = ""
     skip_bad_frames: bool = False
     max_nonfinite_steps: int = 20
+    diagnostics_frames: int = 2
 
     def __post_init__(self) -> None:
         for key in ("epochs", "batch_size", "log_every_steps"):
             if getattr(self, key) < 1:
                 raise FieldError(key, f"must be >= 1, got {getattr(self, key)}")
         for key in ("max_steps", "micro_batch_size", "num_workers", "eval_every_epochs", "checkpoint_every_steps",
-                    "precise_bn_batches", "grad_clip_norm", "weight_decay", "max_nonfinite_steps"):
+                    "precise_bn_batches", "grad_clip_norm", "weight_decay", "max_nonfinite_steps", "diagnostics_frames"):
             if getattr(self, key) < 0:
                 raise FieldError(key, f"must be >= 0, got {getattr(self, key)}")
         if self.micro_batch_size > self.batch_size:

@@ -22,8 +22,11 @@ data:
   val_split: val
   # VoD only; the Astyx recipe uses every point in range.
   camera_view_filter: false
-  # No feature normalisation.
+  # No fixed feature normalisation.
   feature_norm: {}
+  # Columns whose (mean, std) mvfan train measures on the training split when a run starts (the run's
+  # resolved config then holds them in feature_norm); none here.
+  feature_norm_from_train: []
 
 grid:
   # Cylinder range: rho_min, phi_min, z_min, rho_max, phi_max, z_max (m, rad, m);

@@ -29,6 +29,8 @@ data:
     rcs: [-13.0, 14.0]
     v_r: [-3.0, 8.0]
     v_r_comp: [-0.1, 6.0]
+  # Columns whose (mean, std) mvfan train measures on the training split instead; none here.
+  feature_norm_from_train: []
 
 grid:
   # Cylinder range: rho_min, phi_min, z_min, rho_max, phi_max, z_max (m, rad, m);

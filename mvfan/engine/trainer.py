@@ -37,10 +37,12 @@ import torch
 from tqdm import tqdm
 
 from mvfan.config import Config, config_to_dict, dump_config
-from mvfan.data.build import build_checked_dataset
+from mvfan.data.build import build_checked_dataset, build_dataset
+from mvfan.data.statistics import feature_statistics
 from mvfan.data.collate import collate
 from mvfan.data.gt_sampling import GtSampling
 from mvfan.engine import checkpoint as ckpt
+from mvfan.engine.diagnostics import AttentionProbe, ParameterSnapshot, attention_modules, part_grad_norms
 from mvfan.engine.distributed import DistContext, all_gather_objects, mean_over_ranks, setup, teardown
 from mvfan.engine.inference import predict_dataset
 from mvfan.engine.logging import MetricsLogger
@@ -58,6 +60,9 @@ from mvfan.model.norm import recompute_batchnorm_stats
 from mvfan.sim.files import write_atomic
 
 __all__ = ["NonFiniteStepsError", "RunOptions", "TrainSummary", "Trainer", "train"]
+
+# beta2 of each train.optimizer (beta1 is cycled by the one-cycle schedule).
+ADAM_BETA2 = {"adamw": 0.999, "adam_onecycle": 0.99}
 
 RUN_ARTEFACTS = ("checkpoints", "tensorboard", "eval", "metrics.jsonl", "config.yaml", "runtime.json")
 
@@ -129,6 +134,8 @@ class Trainer:
         self.precision, self.precision_reason = self._precision(resume_state)
         check_precision(self.precision, self.device)
         self.train_ds, self.val_ds = self._checked_datasets(options.data_root or cfg.data.root)
+        if resume_state is None and cfg.data.feature_norm_from_train:
+            self.cfg = cfg = self._measured_feature_norm(cfg)
         self.num_workers = t.num_workers if options.num_workers is None else options.num_workers
         self.micro = t.micro_batch_size or t.batch_size // ctx.world_size
         self.steps_per_epoch = steps_per_epoch(len(self.train_ds), t.batch_size)
@@ -148,8 +155,11 @@ class Trainer:
         self.kernel_plan = self._kernel_plan(model, resume_state)
         apply_plan(model, self.kernel_plan)
         self.model = model
+        # OpenPCDet's adam_onecycle is Adam with the weight decay applied to the weights directly
+        # (w -= lr * wd * w, every parameter): AdamW's update, with its own beta2.
+        beta2 = ADAM_BETA2[t.optimizer]
         self.optimizer = torch.optim.AdamW(model.parameters(), lr=t.lr / t.div_factor, weight_decay=t.weight_decay,
-                                           betas=(t.momentum_range[1], 0.999))
+                                           betas=(t.momentum_range[1], beta2))
         self.scheduler = torch.optim.lr_scheduler.OneCycleLR(
             self.optimizer, max_lr=t.lr, total_steps=self.total_steps, pct_start=t.pct_start, div_factor=t.div_factor,
             final_div_factor=t.final_div_factor, base_momentum=t.momentum_range[0], max_momentum=t.momentum_range[1],
@@ -160,11 +170,36 @@ class Trainer:
         self.best: Optional[Dict[str, Any]] = None
         self.elapsed_before = 0.0
         self.pending_validation = False  # saved just before a validation that has not finished
+        self.part_stats: Dict[str, Dict[str, float]] = {}
         if resume_state is not None:
             self._restore(resume_state)
         self.ddp = self._wrap(model)
         self.logger = MetricsLogger(run_dir, enabled=ctx.is_main, resume_step=self.step if resume_state is not None else None,
                                     drop_val_at=self.step if self.pending_validation else None)
+        self.probe = self._attention_probe(options.data_root or cfg.data.root) if ctx.is_main else None
+
+    def _measured_feature_norm(self, cfg: Config) -> Config:
+        """``cfg`` with ``data.feature_norm_from_train`` measured on the training split and moved into ``feature_norm``."""
+        d = cfg.data
+        stats = feature_statistics(self.train_ds, d.feature_norm_from_train, d.point_range_m,
+                                   progress=self.options.progress and self.ctx.is_main and sys.stderr.isatty())
+        if self.ctx.is_main:
+            measured = ", ".join(f"{k} mean {m:g} std {v:g}" for k, (m, v) in stats.items())
+            print(f"mvfan train: feature normalisation measured on split {d.train_split!r}: {measured}", file=sys.stderr)
+        data = dataclasses.replace(d, feature_norm={**dict(d.feature_norm), **stats}, feature_norm_from_train=())
+        cfg = dataclasses.replace(cfg, data=data)
+        if self.ctx.is_main:
+            write_atomic(self.run_dir / "config.yaml", dump_config(cfg))
+        return cfg
+
+    def _attention_probe(self, root: Optional[str]) -> Optional[AttentionProbe]:
+        """The fixed frames of the attention diagnostics (the first of the training split, not augmented)."""
+        n = min(self.cfg.train.diagnostics_frames, len(self.train_ds))
+        if n == 0 or not attention_modules(self.model):
+            return None
+        ds = build_dataset(self.cfg, self.cfg.data.train_split, train=False, root=root)
+        ds.frame_ids = tuple(self.train_ds.frame_ids[:n])
+        return AttentionProbe(collate([ds[i] for i in range(n)]), self.precision, self.device)
 
     # ------------------------------------------------------------------ precision and kernels
 
@@ -301,8 +336,11 @@ class Trainer:
                                            num_workers=self.num_workers, pin_memory=self.device.type == "cuda",
                                            worker_init_fn=release_inherited_memory if self.num_workers else None)
 
-    def train_step(self, micro_batches: List[Any]) -> Dict[str, float]:
-        """One optimizer step over this rank's micro-batches; returns the losses averaged over ranks."""
+    def train_step(self, micro_batches: List[Any], diagnose: bool = False) -> Dict[str, float]:
+        """One optimizer step over this rank's micro-batches; returns the losses averaged over ranks.
+
+        ``diagnose``: also measure each part's gradient norm and update ratio (into ``self.part_stats``).
+        """
         t = self.cfg.train
         inner = self.model
         self.ddp.train()
@@ -325,6 +363,8 @@ class Trainer:
         if self.scaler is not None:
             self.scaler.unscale_(self.optimizer)
         params = [p for p in inner.parameters() if p.grad is not None]
+        grad_norms = part_grad_norms(inner) if diagnose and self.ctx.is_main else None
+        snapshot = ParameterSnapshot(inner) if grad_norms is not None else None
         max_norm = t.grad_clip_norm if t.grad_clip_norm > 0 else float("inf")
         grad_norm = float(torch.nn.utils.clip_grad_norm_(params, max_norm)) if params else 0.0
         loss_finite = all(math.isfinite(v) for v in sums.values())
@@ -339,6 +379,10 @@ class Trainer:
         if self.scaler is not None:
             self.scaler.update()  # after an fp16 overflow it lowers its scale, as when it skips the step itself
         self.nonfinite.record(finite)
+        if snapshot is not None:
+            ratios = snapshot.update_ratios()
+            self.part_stats = {part: {"grad_norm": grad_norms.get(part, 0.0), "update_ratio": ratios.get(part, 0.0)}
+                               for part in sorted(set(grad_norms) | set(ratios))}
         if not finite and self.ctx.is_main:
             self._warn_nonfinite(sums, loss_finite, grad_norm)
         self.scheduler.step()
@@ -364,6 +408,16 @@ class Trainer:
         return {"kind": "train", "step": self.step, "epoch": self.epoch, "lr": self.scheduler.get_last_lr()[0],
                 "loss": loss, "grad_norm": stats["grad_norm"], "skipped_steps": self.nonfinite.total,
                 "frames_per_s": frames_per_s, "time_s": round(elapsed, 3)}
+
+    def _log_diagnostics(self, elapsed: float) -> None:
+        """The diagnostics record of this step (rank 0): parts' gradients and updates, the attention probe."""
+        if not self.ctx.is_main:
+            return
+        record: Dict[str, Any] = {"kind": "diag", "step": self.step, "epoch": self.epoch, "parts": self.part_stats}
+        if self.probe is not None:
+            record.update(self.probe.measure(self.model))
+        record["time_s"] = round(elapsed, 3)
+        self.logger.log(record)
 
     # ------------------------------------------------------------------ validation
 
@@ -453,14 +507,16 @@ class Trainer:
                     n_micro = t.batch_size // self.ctx.world_size // self.micro
                     while self.step_in_epoch < self.steps_per_epoch and self.step < self.total_steps:
                         tick = time.perf_counter()
-                        stats = self.train_step([next(loader) for _ in range(n_micro)])
+                        log_now = (self.step + 1) % t.log_every_steps == 0 or self.step + 1 == self.total_steps
+                        stats = self.train_step([next(loader) for _ in range(n_micro)], diagnose=log_now)
                         stats["stop"] = float(stop.requested)
                         stats = mean_over_ranks(stats, self.ctx)
                         self.step += 1
                         self.step_in_epoch += 1
                         fps = t.batch_size / max(time.perf_counter() - tick, 1e-9)
-                        if self.step % t.log_every_steps == 0 or self.step == self.total_steps:
+                        if log_now:
                             self.logger.log(self._record(stats, fps, elapsed()))
+                            self._log_diagnostics(elapsed())
                         skipped = {"skipped": self.nonfinite.total} if self.nonfinite.total else {}
                         bar.set_postfix(loss=f"{stats['loss_total']:.3f}", lr=f"{self.scheduler.get_last_lr()[0]:.2e}",
                                         epoch=self.epoch + 1, **skipped, refresh=False)

@@ -28,7 +28,7 @@ def build_model(cfg: Config) -> MVFAN:
                       upsample_strides=m.backbone_upsample_strides, num_upsample_filters=m.backbone_upsample_filters),
         head_loss=HeadLossConfig(cls_weight=m.weight_cls, loc_weight=m.weight_loc, dir_weight=m.weight_dir,
                                  dir_cls_weight=m.weight_dir_cls, yaw_in_loc=m.yaw_in_loc, normalize=m.loss_normalize),
-        weight_ax=m.weight_ax,
+        weight_ax=m.weight_ax, attention_logits=m.attention_logits, pm_residual=m.pm_residual,
         decode=dict(score_threshold=m.score_threshold, nms_iou_threshold=m.nms_iou_threshold,
                     max_detections=m.max_detections, nms_pre_max=m.nms_pre_max),
     )

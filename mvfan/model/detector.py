@@ -90,6 +90,8 @@ class MVFAN(nn.Module):
         anchor_sizes, anchor_z, anchor_rotations, matched_iou, unmatched_iou: per class.
         head_loss: loss weights of the anchor head; ``weight_ax`` weighs L_ax.
         decode: keyword arguments of :func:`mvfan.model.postprocess.decode_detections`.
+        attention_logits: ``"dot"`` or ``"cosine"``, the logits of every attention map (mvfan.model.attention).
+        pm_residual: the Positional Map's output ``F + gamma * (w @ F)`` instead of ``w @ F``.
         The remaining arguments are the widths and depths of ModelConfig (config.py).
     """
 
@@ -103,7 +105,7 @@ class MVFAN(nn.Module):
         pfn_norm: str = "points", pfn_z_centre: bool = False,
         view_strides: Sequence[int] = (1, 2, 4), knn_k: int = 16, pm_channels: int = 64, fa_blocks: int = 3,
         fa_sample_ratio: float = 0.5, backbone: Optional[dict] = None, head_loss: HeadLossConfig = HeadLossConfig(),
-        weight_ax: float = 1.0, decode: Optional[dict] = None,
+        weight_ax: float = 1.0, decode: Optional[dict] = None, attention_logits: str = "dot", pm_residual: bool = False,
     ) -> None:
         super().__init__()
         if positional_map and not multi_view:
@@ -125,9 +127,11 @@ class MVFAN(nn.Module):
                                     use_resnet=multi_view, **view)
         self.cyl_view = ViewEncoder(cylinder_grid, "cylinder", c, out_channels=view_channels, **view) if multi_view else None
         d0 = 2 * view_channels if multi_view else pfn_channels
-        self.pos_map = PositionalMap(feature_channels=d0, d=pm_channels, k=knn_k) if positional_map else None
+        self.pos_map = (PositionalMap(feature_channels=d0, d=pm_channels, k=knn_k, logits=attention_logits, residual=pm_residual)
+                        if positional_map else None)
         self.radar_backbone = (
-            RadarFeatureBackbone(d0, len(self.radar_columns), num_blocks=fa_blocks, k=knn_k, sample_ratio=fa_sample_ratio)
+            RadarFeatureBackbone(d0, len(self.radar_columns), num_blocks=fa_blocks, k=knn_k, sample_ratio=fa_sample_ratio,
+                                 logits=attention_logits)
             if radar_assisted else None
         )
         canvas_channels = d0 if (multi_view or radar_assisted) else pfn_channels

@@ -15,12 +15,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Optional, Union
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
+from mvfan.model.attention import AttentionLogits
 from mvfan.model.pfn import LinearBNReLU
 from mvfan.ops.knn import knn, knn_centres
 
@@ -47,7 +49,7 @@ def local_geometry(xyz: Tensor, offsets: Tensor, k: int) -> Tensor:
     return torch.cat([centre, rel, dist], dim=1)  # (N, 7)
 
 
-def _attention_rows(query: Tensor, key: Tensor, value: Tensor, scale: float) -> Tensor:
+def _attention_rows(query: Tensor, key: Tensor, value: Tensor, scale: Union[float, Tensor]) -> Tensor:
     """(r, d) query rows against one frame's (n, d) keys and (n, C) values -> (r, C).
 
     ``sigmoid(x_j) / sum_k sigmoid(x_k)`` is computed as ``exp(s_j - m) / sum_k exp(s_k - m)`` with
@@ -65,9 +67,10 @@ def _attention_rows(query: Tensor, key: Tensor, value: Tensor, scale: float) -> 
 
 
 def frame_sigmoid_attention(
-    query: Tensor, key: Tensor, value: Tensor, offsets: Tensor, block_rows: int = 1024, checkpoint_blocks: bool = False
+    query: Tensor, key: Tensor, value: Tensor, offsets: Tensor, block_rows: int = 1024, checkpoint_blocks: bool = False,
+    scale: Optional[Union[float, Tensor]] = None,
 ) -> Tensor:
-    """Per frame ``rownorm(sigmoid(query @ key^T / sqrt(d))) @ value``, built ``block_rows`` rows at a time.
+    """Per frame ``rownorm(sigmoid(scale * query @ key^T)) @ value``, built ``block_rows`` rows at a time.
 
     Args:
         query, key: (N, d) float.
@@ -76,13 +79,16 @@ def frame_sigmoid_attention(
         block_rows: rows of the N x N matrix materialised at once (memory ~ block_rows x N_frame).
         checkpoint_blocks: while autograd records, recompute each block in backward instead of
             keeping its (block_rows, N_frame) matrices (training memory bounded like inference).
+        scale: the logits' factor; None: ``1 / sqrt(d)`` (the paper). A 0-d tensor (a learnable
+            temperature, :class:`mvfan.model.attention.AttentionLogits`) takes gradients.
 
     Returns:
         (N, C) float; every row's weights sum to 1 over its frame. Same values for any block size.
     """
     if block_rows < 1:
         raise ValueError(f"block_rows must be >= 1, got {block_rows}")
-    scale = 1.0 / math.sqrt(query.shape[1])
+    if scale is None:
+        scale = 1.0 / math.sqrt(query.shape[1])
     recompute = checkpoint_blocks and torch.is_grad_enabled()
     bounds = offsets.tolist()
     blocks = []
@@ -128,7 +134,7 @@ class PositionalMapOutput:
     """Output of :class:`PositionalMap`.
 
     Attributes:
-        features: (N, feature_channels) float, M_0 = w @ F.
+        features: (N, feature_channels) float, M_0 = w @ F (or ``F + gamma * (w @ F)`` with the residual).
         aux_logits: (N, 2) float, ``w @ psi(E)``; columns (background, foreground). The paper's
             A is ``sigmoid(aux_logits)``; the focal loss applies the sigmoid itself.
     """
@@ -146,10 +152,16 @@ class PositionalMap(nn.Module):
         k: kNN neighbours of the positional encoding.
         block_rows: rows of a frame's N x N map held at once.
         checkpoint_blocks: recompute the map's blocks in backward (bounded training memory).
+        logits: ``"dot"`` (``phi(e_i) . theta(e_j) / sqrt(d)``, the paper) or ``"cosine"`` (bounded,
+            a learnable temperature; :mod:`mvfan.model.attention`).
+        residual: ``M_0 = F + gamma * (w @ F)`` with a learnable scalar gamma starting at 0, instead
+            of the paper's ``M_0 = w @ F`` (which, uniform at initialisation, averages every point's
+            features into the frame mean).
     """
 
     def __init__(
-        self, feature_channels: int = 128, d: int = 64, k: int = 16, block_rows: int = 1024, checkpoint_blocks: bool = False
+        self, feature_channels: int = 128, d: int = 64, k: int = 16, block_rows: int = 1024, checkpoint_blocks: bool = False,
+        logits: str = "dot", residual: bool = False,
     ) -> None:
         super().__init__()
         self.feature_channels = feature_channels
@@ -159,6 +171,10 @@ class PositionalMap(nn.Module):
         self.phi = nn.Linear(d, d)
         self.theta = nn.Linear(d, d)
         self.psi = nn.Linear(d, 2)
+        self.logits = AttentionLogits(d, logits)
+        self.residual = residual
+        if residual:
+            self.gamma = nn.Parameter(torch.zeros(()))
 
     def forward(self, xyz: Tensor, features: Tensor, offsets: Tensor) -> PositionalMapOutput:
         """Re-weight the multi-view point features.
@@ -172,5 +188,9 @@ class PositionalMap(nn.Module):
             raise ValueError(f"features must be ({xyz.shape[0]}, {self.feature_channels}), got {tuple(features.shape)}")
         e = self.encoding(xyz, offsets)  # (N, 3) -> (N, d)
         value = torch.cat([features.to(e.dtype), self.psi(e).to(e.dtype)], dim=1)  # (N, F + 2)
-        mixed = frame_sigmoid_attention(self.phi(e), self.theta(e), value, offsets, self.block_rows, self.checkpoint_blocks)  # (N, F + 2)
-        return PositionalMapOutput(features=mixed[:, : self.feature_channels], aux_logits=mixed[:, self.feature_channels :])
+        query, key, scale = self.logits(self.phi(e), self.theta(e), offsets)  # (N, d), (N, d)
+        mixed = frame_sigmoid_attention(query, key, value, offsets, self.block_rows, self.checkpoint_blocks, scale)  # (N, F + 2)
+        out = mixed[:, : self.feature_channels]  # (N, F)
+        if self.residual:
+            out = features.to(out.dtype) + self.gamma.to(out.dtype) * out
+        return PositionalMapOutput(features=out, aux_logits=mixed[:, self.feature_channels :])

@@ -16,6 +16,7 @@ The decoder MLP is Linear-BN-ReLU (no activation after the sum), so the output i
 learned correction. A Radar Assisted Block is
 
     X = rownorm(sigmoid(phi(M) psi(M)^T / sqrt(d))) @ theta([R, c, P - c, |P - c|]) + phi(M)
+    (model.attention_logits cosine: phi(M) and psi(M) L2-normalised, times a learnable temperature)
     X <- ReLU(BN(X))
 
 with phi, psi Linear(d_i, d_{i+1}), theta = Linear(|R| + 7, d)-BN-ReLU-Linear(d, d), d = d_{i+1}, c the
@@ -31,6 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from mvfan.model.attention import AttentionLogits
 from mvfan.model.pfn import LinearBNReLU, PointBatchNorm1d
 from mvfan.model.positional_map import GEOMETRY_CHANNELS, frame_sigmoid_attention, local_geometry
 from mvfan.ops.interpolate import three_nn_interpolate
@@ -47,6 +49,8 @@ class RadarAssistedBlock(nn.Module):
         k: kNN neighbours for the centres c.
         block_rows: rows of a frame's N x N map held at once.
         checkpoint_blocks: recompute the map's blocks in backward (bounded training memory).
+        logits: ``"dot"`` (``phi(M) . psi(M) / sqrt(d)``, the paper) or ``"cosine"``
+            (:mod:`mvfan.model.attention`).
     """
 
     def __init__(
@@ -57,6 +61,7 @@ class RadarAssistedBlock(nn.Module):
         k: int = 16,
         block_rows: int = 1024,
         checkpoint_blocks: bool = False,
+        logits: str = "dot",
     ) -> None:
         super().__init__()
         if k < 1:
@@ -70,6 +75,7 @@ class RadarAssistedBlock(nn.Module):
         self.psi = nn.Linear(in_channels, out_channels)
         self.theta = nn.Sequential(LinearBNReLU(radar_channels + GEOMETRY_CHANNELS, out_channels), nn.Linear(out_channels, out_channels))
         self.norm = PointBatchNorm1d(out_channels, eps=1e-3, momentum=0.01)
+        self.logits = AttentionLogits(out_channels, logits)
 
     def forward(self, features: Tensor, xyz: Tensor, radar: Tensor, offsets: Tensor) -> Tensor:
         """(N, d_i) features M at (N, 3) positions with (N, |R|) radar features -> (N, d_{i+1})."""
@@ -83,7 +89,8 @@ class RadarAssistedBlock(nn.Module):
         value = self.theta(torch.cat([radar.to(geometry.dtype), geometry], dim=1))  # (N, |R| + 7) -> (N, d)
         query = self.phi(features)  # (N, d_i) -> (N, d)
         key = self.psi(features)  # (N, d_i) -> (N, d)
-        mixed = frame_sigmoid_attention(query, key, value, offsets, self.block_rows, self.checkpoint_blocks)  # (N, d)
+        q, k, scale = self.logits(query, key, offsets)  # (N, d), (N, d): the logits' form
+        mixed = frame_sigmoid_attention(q, k, value, offsets, self.block_rows, self.checkpoint_blocks, scale)  # (N, d)
         return F.relu(self.norm(mixed + query))  # (N, d)
 
 
@@ -98,6 +105,7 @@ class RadarFeatureBackbone(nn.Module):
         sample_ratio: fraction of a frame's points kept by each FPS (ceil per frame).
         block_rows: rows of a frame's N x N map held at once.
         checkpoint_blocks: recompute the maps' blocks in backward (bounded training memory).
+        logits: the attention logits' form in every block (:class:`RadarAssistedBlock`).
     """
 
     def __init__(
@@ -109,6 +117,7 @@ class RadarFeatureBackbone(nn.Module):
         sample_ratio: float = 0.5,
         block_rows: int = 1024,
         checkpoint_blocks: bool = False,
+        logits: str = "dot",
     ) -> None:
         super().__init__()
         if num_blocks < 1:
@@ -121,7 +130,8 @@ class RadarFeatureBackbone(nn.Module):
         widths = [in_channels * 2**i for i in range(num_blocks + 1)]
         self.widths = tuple(widths)
         self.blocks = nn.ModuleList(
-            RadarAssistedBlock(widths[i], radar_channels, widths[i + 1], k=k, block_rows=block_rows, checkpoint_blocks=checkpoint_blocks)
+            RadarAssistedBlock(widths[i], radar_channels, widths[i + 1], k=k, block_rows=block_rows, checkpoint_blocks=checkpoint_blocks,
+                               logits=logits)
             for i in range(num_blocks)
         )
         # up[i] maps level i + 1 to level i: d_{i+1} -> d_i.

@@ -36,6 +36,11 @@ model:
   loss_normalize: batch
   pfn_norm: points
   pfn_z_centre: false
+  # Attention (the Positional Map and the radar assisted blocks): logits q.k / sqrt(d) as the paper writes
+  # them (dot) or cosine (q, k L2-normalised, a learnable temperature in [0.1, 10]); the Positional Map's
+  # output w @ F (false, the paper) or F + gamma (w @ F) with a learnable gamma from 0 (true).
+  attention_logits: dot
+  pm_residual: false
   # Decoding: score threshold, rotated NMS (BEV IoU, per class), boxes kept before / after NMS.
   score_threshold: 0.1
   nms_iou_threshold: 0.01

@@ -10,6 +10,8 @@ train:
   # over micro-batches of that many frames (0: the whole per-process batch at once).
   batch_size: 8
   micro_batch_size: 0
+  # adamw (beta2 0.999) or adam_onecycle (OpenPCDet's: the same decoupled weight decay, beta2 0.99).
+  optimizer: adamw
   # Peak learning rate, AdamW weight decay, global gradient-norm clip (0: none).
   lr: 0.003
   weight_decay: 0.01
@@ -51,3 +53,6 @@ train:
   # Steps with a non-finite loss or gradient skip their update; stop (checkpoint saved) after this
   # many in a row (0: never stop).
   max_nonfinite_steps: 20
+  # Training frames on which the attention maps are measured every log_every_steps (0: none); metrics.jsonl
+  # records them with each part's gradient and update sizes (docs/training.md, "Diagnostics").
+  diagnostics_frames: 2

@@ -10,6 +10,7 @@ data:
   val_split: val
   camera_view_filter: false
   feature_norm: {}
+  feature_norm_from_train: []
 grid:
   cylinder_range: [0.0, 0.0, -3.0, 100.6, 3.141592653589793, 1.0]
   cylinder_cell: [100.6, 0.002454369260617026, 0.04]
@@ -28,6 +29,7 @@ train:
   max_steps: 0
   batch_size: 8
   micro_batch_size: 0
+  optimizer: adamw
   lr: 0.003
   weight_decay: 0.01
   grad_clip_norm: 10.0
@@ -47,3 +49,4 @@ train:
   eval_protocol: ''
   skip_bad_frames: false
   max_nonfinite_steps: 20
+  diagnostics_frames: 2

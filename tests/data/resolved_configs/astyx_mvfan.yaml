@@ -10,6 +10,7 @@ data:
   val_split: val
   camera_view_filter: false
   feature_norm: {}
+  feature_norm_from_train: []
 grid:
   cylinder_range: [0.0, 0.0, -3.0, 100.6, 3.141592653589793, 1.0]
   cylinder_cell: [100.6, 0.002454369260617026, 0.04]
@@ -55,6 +56,8 @@ model:
   loss_normalize: batch
   pfn_norm: points
   pfn_z_centre: false
+  attention_logits: dot
+  pm_residual: false
   score_threshold: 0.1
   nms_iou_threshold: 0.01
   nms_pre_max: 1000
@@ -64,6 +67,7 @@ train:
   max_steps: 0
   batch_size: 8
   micro_batch_size: 0
+  optimizer: adamw
   lr: 0.003
   weight_decay: 0.01
   grad_clip_norm: 10.0
@@ -83,3 +87,4 @@ train:
   eval_protocol: ''
   skip_bad_frames: false
   max_nonfinite_steps: 20
+  diagnostics_frames: 2

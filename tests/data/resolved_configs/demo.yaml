@@ -13,6 +13,7 @@ data:
     rcs: [-13.0, 14.0]
     v_r: [-3.0, 8.0]
     v_r_comp: [-0.1, 6.0]
+  feature_norm_from_train: []
 grid:
   cylinder_range: [0.0, 0.0, -3.0, 36.2, 3.141592653589793, 2.0]
   cylinder_cell: [36.2, 0.009817477042468103, 0.2]
@@ -60,6 +61,8 @@ model:
   loss_normalize: batch
   pfn_norm: points
   pfn_z_centre: false
+  attention_logits: dot
+  pm_residual: false
   score_threshold: 0.1
   nms_iou_threshold: 0.01
   nms_pre_max: 1000
@@ -69,6 +72,7 @@ train:
   max_steps: 600
   batch_size: 4
   micro_batch_size: 0
+  optimizer: adamw
   lr: 0.003
   weight_decay: 0.01
   grad_clip_norm: 10.0
@@ -88,3 +92,4 @@ train:
   eval_protocol: ''
   skip_bad_frames: false
   max_nonfinite_steps: 20
+  diagnostics_frames: 2
