@@ -8,6 +8,13 @@ Runs the checkpoint (the optimised inference path, in its training precision) ov
   mask: mean A on foreground / background points, recall and precision at A >= 0.5, ROC AUC;
 * **detections**: detections per frame, and the share of ground-truth objects that some detection
   (score above the model's threshold) overlaps at BEV IoU >= 0.5 and at 3D IoU >= 0.5;
+* **attention** (models with attention maps): for the Positional Map (``pm``) and each radar assisted
+  block (``fa0``, ...) the statistics of :mod:`mvfan.engine.diagnostics` over the first ``--frames``
+  frames, in evaluation mode: logit quantiles, the share of sigmoid weights above 0.99 and below
+  0.01 (saturation), the median effective number of points per row as a share of the frame;
+* **boxes**: each ground-truth object is matched to the highest-scoring unused detection of its
+  class with BEV IoU >= 0.5; over the matches the median ``|dz|`` (m), the median yaw error
+  (degrees, in [0, 180]) and the share of matches whose 3D IoU reaches 0.5;
 * **radar features at test time**: the headline AP (and, for Astyx, moderate 3D R40 and BEV R11 /
   R40), then again with each radar feature replaced by
   its split mean (the information removed, the scale kept): how much the trained model uses it.
@@ -21,6 +28,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import sys
 from typing import Dict, List, Optional, Sequence
 
@@ -30,13 +38,14 @@ import torch
 from mvfan.data.build import build_dataset
 from mvfan.data.collate import collate
 from mvfan.engine.checkpoint import load_model
+from mvfan.engine.diagnostics import attention_statistics, recording
 from mvfan.engine.precision import autocast
 from mvfan.errors import MvfanError
 from mvfan.eval.protocol import HEADLINE_METRIC, metric_at
 from mvfan.eval.run import evaluate_detections
 from mvfan.model.detector import foreground_mask
 from mvfan.model.optimize import optimize_for_inference
-from mvfan.ops.iou import bev_iou, boxes3d_iou
+from mvfan.ops.iou import bev_iou, boxes3d_iou, boxes3d_iou_pairwise
 from mvfan.structures import PointBatch
 
 
@@ -66,6 +75,48 @@ def roc_auc(scores: np.ndarray, positive: np.ndarray) -> float:
     mid = first + (counts - 1) / 2.0 + 1.0
     ranks[order] = np.repeat(mid, counts)
     return float((ranks[positive].sum() - n_pos * (n_pos + 1) / 2.0) / (n_pos * n_neg))
+
+
+@torch.no_grad()
+def attention_report(model: torch.nn.Module, frames: List, precision: str, device: torch.device) -> Dict:
+    """The attention statistics of ``model`` (evaluation mode) over ``frames``, one forward of them all."""
+    if not frames:
+        return {}
+    batch = collate(frames).to(device)
+    with recording(model) as records, autocast(precision, device):
+        model(batch.points)
+    return {name: attention_statistics(recs)[0] for name, recs in records.items() if recs}
+
+
+def box_errors(ds, detections) -> Dict:
+    """|dz|, yaw error and 3D IoU of the matches at BEV IoU >= 0.5 (module docstring), every class together."""
+    dz, dyaw, iou3d, gt_count = [], [], [], 0
+    for i, det in enumerate(detections):
+        frame = ds[i]
+        keep = frame.labels >= 0
+        gt, gt_labels = frame.boxes.tensor[keep].float(), frame.labels[keep]
+        gt_count += len(gt)
+        if len(gt) == 0 or len(det.boxes) == 0:
+            continue
+        order = torch.argsort(det.scores, descending=True, stable=True)
+        boxes, labels = det.boxes.tensor[order].float(), det.labels[order]
+        bev = bev_iou(boxes[:, [0, 1, 3, 4, 6]], gt[:, [0, 1, 3, 4, 6]])  # (D, M)
+        used = torch.zeros(len(boxes), dtype=torch.bool)
+        for j in range(len(gt)):
+            free = torch.nonzero((bev[:, j] >= 0.5) & (labels == gt_labels[j]) & ~used).flatten()
+            if free.numel() == 0:
+                continue
+            d = int(free[0])  # the highest-scoring one
+            used[d] = True
+            dz.append(abs(float(boxes[d, 2] - gt[j, 2])))
+            diff = float(boxes[d, 6] - gt[j, 6])
+            dyaw.append(abs(math.degrees(math.atan2(math.sin(diff), math.cos(diff)))))
+            iou3d.append(float(boxes3d_iou_pairwise(boxes[d:d + 1], gt[j:j + 1])[0]))
+    out: Dict = {"gt_objects": gt_count, "bev_matches": len(dz)}
+    if dz:
+        out.update({"median_abs_dz_m": float(np.median(dz)), "median_yaw_error_deg": float(np.median(dyaw)),
+                    "share_3d_iou_0.5": float(np.mean(np.asarray(iou3d) >= 0.5))})
+    return out
 
 
 @torch.no_grad()
@@ -107,7 +158,8 @@ def run_pass(net, ds, precision: str, device, batch_size: int, column: Optional[
     return result
 
 
-def diagnose(checkpoint: str, data_root: Optional[str], split: str, batch_size: int = 4, device: str = "cpu") -> Dict:
+def diagnose(checkpoint: str, data_root: Optional[str], split: str, batch_size: int = 4, device: str = "cpu",
+             frames: int = 8) -> Dict:
     dev = torch.device(device)
     model, cfg, _ = load_model(checkpoint, dev)
     precision = cfg.train.precision if cfg.train.precision in ("fp32", "bf16") else "fp32"
@@ -139,6 +191,10 @@ def diagnose(checkpoint: str, data_root: Optional[str], split: str, batch_size: 
             "precision_at_0.5": float(fg[hit].mean()) if hit.any() else None,
             "roc_auc": roc_auc(a, fg)}
     rec = base["recall"]
+    report["boxes"] = box_errors(ds, base["detections"])
+    attention = attention_report(model, [ds[i] for i in range(min(frames, n_frames))], precision, dev)
+    if attention:
+        report["attention"] = attention
     report["detections"] = {"per_frame": round(sum(len(d.boxes) for d in base["detections"]) / max(n_frames, 1), 1),
                             "gt_objects": rec["gt"],
                             "gt_found_bev_0.5": rec["bev"] / rec["gt"] if rec["gt"] else None,
@@ -163,12 +219,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--split", default="val")
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--frames", type=int, default=8, help="frames of the attention statistics (default 8)")
     parser.add_argument("--json", default=None, help="also write the reports (a list) to this file")
     args = parser.parse_args(argv)
     reports: List[Dict] = []
     try:
         for ckpt in args.checkpoint:
-            report = diagnose(ckpt, args.data_root, args.split, args.batch_size, args.device)
+            report = diagnose(ckpt, args.data_root, args.split, args.batch_size, args.device, args.frames)
             reports.append(report)
             print(json.dumps(report, indent=2))
     except MvfanError as err:

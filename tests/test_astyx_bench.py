@@ -196,6 +196,9 @@ def test_diagnose_reports_the_positional_map_recall_and_feature_use(tmp_path):
     assert report["frames"] > 0 and 0 < report["points"]["foreground_share"] < 1
     assert set(report["points"]["features"]) == {"v_r", "mag"}
     assert 0 <= report["positional_map"]["roc_auc"] <= 1
+    assert set(report["attention"]) == {"pm", "fa0", "fa1", "fa2"}
+    assert all(0 <= a["above_099"] <= 1 and 0 < a["effective_share"] <= 1 for a in report["attention"].values())
+    assert report["boxes"]["gt_objects"] > 0 and 0 <= report["boxes"]["bev_matches"] <= report["boxes"]["gt_objects"]
     removal = report["test_time_feature_removal"]
     assert set(removal) == {"as_is", "v_r_replaced_by_mean", "mag_replaced_by_mean"}
     assert set(removal["as_is"]) == {"moderate.Car.3d.r11", "moderate.Car.3d.r40", "moderate.Car.bev.r11", "moderate.Car.bev.r40"}

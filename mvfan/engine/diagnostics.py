@@ -25,6 +25,7 @@ a run's weights and losses are the same with and without it (tests/test_diagnost
 from __future__ import annotations
 
 import contextlib
+import re
 from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
@@ -81,14 +82,15 @@ class ParameterSnapshot:
 
 
 def attention_modules(model: nn.Module) -> Dict[str, AttentionLogits]:
-    """``{"pm": ..., "fa0": ..., "fa1": ...}``: the attention maps of a detector, in forward order."""
+    """``{"pm": ..., "fa0": ..., "fa1": ...}``: the attention maps of a detector (or of a wrapper holding one)."""
     out: Dict[str, AttentionLogits] = {}
     for name, module in model.named_modules():
         if isinstance(module, AttentionLogits):
-            if name.startswith("pos_map."):
+            block = re.search(r"radar_backbone\.blocks\.(\d+)\.logits$", name)
+            if name.endswith("pos_map.logits"):
                 out["pm"] = module
-            elif name.startswith("radar_backbone.blocks."):
-                out[f"fa{name.split('.')[2]}"] = module
+            elif block:
+                out[f"fa{block.group(1)}"] = module
             else:
                 out[name] = module
     return out
@@ -199,9 +201,9 @@ class AttentionProbe:
             stats, rows = attention_statistics(recs, self.previous.get(name))
             self.previous[name] = rows
             if modules[name].mode == "cosine":
-                stats["temperature"] = float(modules[name].temperature())
+                stats["temperature"] = float(modules[name].temperature().detach())
             out["attention"][name] = stats
         gamma = getattr(getattr(model, "pos_map", None), "gamma", None)
         if gamma is not None:
-            out["pm_gamma"] = float(gamma)
+            out["pm_gamma"] = float(gamma.detach())
         return out

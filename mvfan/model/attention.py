@@ -68,5 +68,6 @@ class AttentionLogits(nn.Module):
         else:
             scale = 1.0 / math.sqrt(query.shape[1])
         if self.probe is not None:
-            self.probe.append(AttentionRecord(query.detach().float(), key.detach().float(), float(scale), offsets.detach()))
+            self.probe.append(AttentionRecord(query.detach().float(), key.detach().float(), float(scale.detach()) if isinstance(scale, Tensor) else scale,
+                                              offsets.detach()))
         return query, key, scale
