@@ -159,10 +159,12 @@ def run_pass(net, ds, precision: str, device, batch_size: int, column: Optional[
 
 
 def diagnose(checkpoint: str, data_root: Optional[str], split: str, batch_size: int = 4, device: str = "cpu",
-             frames: int = 8) -> Dict:
+             frames: int = 8, precision: str = "train") -> Dict:
+    """The report of one checkpoint; ``precision`` ``train``: its training precision where that is fp32 or bf16, else fp32."""
     dev = torch.device(device)
     model, cfg, _ = load_model(checkpoint, dev)
-    precision = cfg.train.precision if cfg.train.precision in ("fp32", "bf16") else "fp32"
+    if precision == "train":
+        precision = cfg.train.precision if cfg.train.precision in ("fp32", "bf16") else "fp32"
     ds = build_dataset(cfg, split, train=False, root=data_root)
     net = optimize_for_inference(model, precision, device=dev)
     headline = HEADLINE_METRIC[cfg.data.dataset]
@@ -220,12 +222,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--frames", type=int, default=8, help="frames of the attention statistics (default 8)")
+    parser.add_argument("--precision", choices=("train", "fp32", "bf16"), default="train",
+                        help="inference precision (default train: the checkpoint's train.precision if fp32 or bf16, else fp32)")
     parser.add_argument("--json", default=None, help="also write the reports (a list) to this file")
     args = parser.parse_args(argv)
     reports: List[Dict] = []
     try:
         for ckpt in args.checkpoint:
-            report = diagnose(ckpt, args.data_root, args.split, args.batch_size, args.device, args.frames)
+            report = diagnose(ckpt, args.data_root, args.split, args.batch_size, args.device, args.frames, args.precision)
             reports.append(report)
             print(json.dumps(report, indent=2))
     except MvfanError as err:

@@ -231,3 +231,32 @@ def test_the_committed_trained_configs_are_the_builtin_ones_with_the_documented_
                 "train.precision=bf16", "train.eval_every_epochs=1", "train.precise_bn_batches=4"]
     path = PROJECT / "benchmarks" / "astyx_configs" / f"astyx_{variant}_2ep.yaml"
     assert load_config(str(path)) == load_config(f"astyx_{variant}", schedule)
+
+
+def test_diagnose_box_errors_match_each_object_to_the_best_scoring_free_detection():
+    from mvfan.structures import Boxes3D, Detections, Frame
+
+    spec = importlib.util.spec_from_file_location("astyx_diagnose", PROJECT / "benchmarks" / "astyx_diagnose.py")
+    diag = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(diag)
+    import math
+
+    import torch
+
+    gt = torch.tensor([[10.0, 0.0, 0.6, 4.0, 1.8, 1.6, 0.0], [20.0, 5.0, 0.6, 4.0, 1.8, 1.6, 0.5]])
+    frame = Frame("000001", torch.zeros(0, 5), ("x", "y", "z", "v_r", "mag"), Boxes3D(gt), ("Car", "Car"),
+                  torch.tensor([0, 0]), ("Car",), torch.tensor([0, 0]))
+    dets = Detections("000001", Boxes3D(torch.tensor([
+        [10.0, 0.0, 1.1, 4.0, 1.8, 1.6, 0.0],  # score 0.5: same BEV box, 0.5 m high: BEV IoU 1, 3D IoU 1.1 / 2.1
+        [10.1, 0.0, 0.7, 4.0, 1.8, 1.6, 0.1],  # score 0.9: the match of object 0 (best-scoring)
+        [20.0, 5.0, 0.6, 4.0, 1.8, 1.6, 0.5 + math.pi],  # flipped: BEV IoU 1, yaw error 180 degrees
+        [50.0, 0.0, 0.6, 4.0, 1.8, 1.6, 0.0],  # overlaps nothing
+    ])), torch.tensor([0.5, 0.9, 0.3, 0.99]), torch.tensor([0, 0, 0, 0]), ("Car",))
+    out = diag.box_errors([frame], [dets])
+    assert out["gt_objects"] == 2 and out["bev_matches"] == 2
+    # |dz| 0.1 and 0.0; yaw errors 0.1 rad and 180 degrees; both reach 3D IoU 0.5.
+    assert out["median_abs_dz_m"] == pytest.approx(0.05, abs=1e-6)
+    assert out["median_yaw_error_deg"] == pytest.approx((math.degrees(0.1) + 180.0) / 2, abs=1e-3)
+    assert out["share_3d_iou_0.5"] == 1.0
+    assert diag.box_errors([frame], [Detections("000001", Boxes3D(torch.zeros(0, 7)), torch.zeros(0), torch.zeros(0, dtype=torch.long), ("Car",))]) \
+        == {"gt_objects": 2, "bev_matches": 0}
