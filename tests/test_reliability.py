@@ -75,8 +75,8 @@ def _record_states(trainer: Trainer) -> Dict[int, Dict[str, torch.Tensor]]:
     states = {0: _state(trainer.model)}
     step = trainer.train_step
 
-    def recorded(batches):
-        stats = step(batches)
+    def recorded(batches, **kwargs):
+        stats = step(batches, **kwargs)
         states[trainer.step + 1] = _state(trainer.model)
         return stats
 
@@ -107,7 +107,8 @@ def test_a_non_finite_loss_or_gradient_skips_the_update_and_changes_nothing(sim_
 
 def test_too_many_in_a_row_stop_the_run_with_a_good_resumable_checkpoint(sim_vod, tmp_path, monkeypatch, capsys):
     run = tmp_path / "run"
-    args = ["--config", "vod_mvfan", "--data-root", str(sim_vod), *set_args(TINY + ["train.max_nonfinite_steps=3"]),
+    # No attention probe: its training-mode forward passes would count as steps in the hook below.
+    args = ["--config", "vod_mvfan", "--data-root", str(sim_vod), *set_args(TINY + ["train.max_nonfinite_steps=3", "train.diagnostics_frames=0"]),
             "--max-steps", "8", "--no-val", "--no-progress"]
     real_build = trainer_module.build_model
     before_bad: Dict[str, Dict[str, torch.Tensor]] = {}
