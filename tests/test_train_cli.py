@@ -160,7 +160,8 @@ def test_killed_and_interrupted_runs_resume_to_the_uninterrupted_parameters(vod_
             assert torch.equal(value, model[key]), (how, key)
         ref_opt, opt = ref_state["optimizer"]["state"], state["optimizer"]["state"]
         assert all(torch.equal(ref_opt[i]["exp_avg"], opt[i]["exp_avg"]) for i in ref_opt)
-        losses = lambda r: [(x["step"], x["loss"]["total"]) for x in read_metrics(r / "metrics.jsonl")]  # noqa: E731
+        losses = lambda r: [(x["step"], x["loss"]["total"]) for x in read_metrics(r / "metrics.jsonl")  # noqa: E731
+                            if x["kind"] == "train"]
         assert losses(run) == losses(reference)
 
 
