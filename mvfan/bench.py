@@ -287,7 +287,11 @@ class _WorkerProcess:
                 self._fail()
         self.proc = subprocess.Popen([sys.executable, "-m", "mvfan.bench", json.dumps(job)], stdin=subprocess.PIPE,
                                      stdout=subprocess.PIPE, stderr=self.errors, text=True, env=dict(os.environ))
-        self._reply()  # {"ready": true} once built and warmed up
+        try:
+            self._reply()  # {"ready": true} once built and warmed up
+        except BaseException:  # a failure or a signal while it starts: it is not in the caller's list yet
+            self.close()
+            raise
 
     def _reply(self) -> Dict[str, Any]:
         line = self.proc.stdout.readline()
@@ -308,9 +312,16 @@ class _WorkerProcess:
         return self._reply()
 
     def close(self) -> None:
+        """Stop the worker process (it is killed: it holds nothing to save) and close its log."""
         if self.proc is not None and self.proc.poll() is None:
             self.proc.kill()
             self.proc.wait()
+        if self.proc is not None:
+            for stream in (self.proc.stdin, self.proc.stdout):
+                try:
+                    stream.close()
+                except (OSError, ValueError):
+                    pass
         self.errors.close()
 
 
@@ -481,6 +492,10 @@ def format_results(results: Dict[str, Any]) -> str:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Worker entry point: ``python -m mvfan.bench JOB_JSON`` (driven over stdin / stdout, see :func:`serve`);
     ``--plan JOB_JSON`` only builds the inference model (its kernel probe fills the cache)."""
+    from mvfan.reliability import quiet_worker_signals
+
+    # The driver decides what a Ctrl-C or SIGTERM means and stops its workers itself (_WorkerProcess.close).
+    quiet_worker_signals()
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[0] == "--plan":  # build the inference model only: its layout probe fills the cache
         _Worker(dict(json.loads(argv[1]), warmup=0))

@@ -7,6 +7,7 @@ traceback and the command exits with status 2.
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import os
 import sys
@@ -57,12 +58,17 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_simulate(args: argparse.Namespace) -> int:
+    from mvfan.reliability import Interrupted
     from mvfan.sim import write_dataset
 
-    summary = write_dataset(
-        args.format, args.out, args.frames, scans=args.scans, seed=args.seed, progress=not args.no_progress,
-        val_fraction=args.val_fraction, overwrite=args.overwrite,
-    )
+    try:
+        summary = write_dataset(
+            args.format, args.out, args.frames, scans=args.scans, seed=args.seed, progress=not args.no_progress,
+            val_fraction=args.val_fraction, overwrite=args.overwrite,
+        )
+    except Interrupted as err:
+        raise err.note(f"the frames written so far in {args.out} have no split lists, so no command reads the folder as a "
+                       "dataset: `mvfan simulate ... --overwrite` writes it again")
     print(summary.format())
     return 0
 
@@ -192,6 +198,15 @@ def evaluate_protocol(args: argparse.Namespace) -> Optional[str]:
 
 
 def _run_evaluate(args: argparse.Namespace) -> int:
+    from mvfan.reliability import Interrupted
+
+    try:
+        return _evaluate(args)
+    except Interrupted as err:
+        raise err.note(f"nothing was written{f' ({args.json_file} is as it was)' if args.json_file else ''}")
+
+
+def _evaluate(args: argparse.Namespace) -> int:
     from mvfan.eval.report import format_result
     from mvfan.eval.run import evaluate_prediction_dir
 
@@ -235,13 +250,17 @@ def _add_perturb(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_perturb(args: argparse.Namespace) -> int:
+    from mvfan.reliability import Interrupted
     from mvfan.sim.detections import write_perturbed_detections
 
-    summary = write_perturbed_detections(
-        args.dataset, args.data_root, args.split, args.out, seed=args.seed, miss_rate=args.miss_rate,
-        false_positives_per_frame=args.false_positives, center_sigma_m=args.center_sigma,
-        progress=not args.no_progress, overwrite=args.overwrite,
-    )
+    try:
+        summary = write_perturbed_detections(
+            args.dataset, args.data_root, args.split, args.out, seed=args.seed, miss_rate=args.miss_rate,
+            false_positives_per_frame=args.false_positives, center_sigma_m=args.center_sigma,
+            progress=not args.no_progress, overwrite=args.overwrite,
+        )
+    except Interrupted as err:
+        raise err.note(f"`mvfan perturb ... --out {args.out} --overwrite` writes it again")
     print(summary.format())
     return 0
 
@@ -263,6 +282,9 @@ def build_parser() -> argparse.ArgumentParser:
     cli_bench.register(sub)
     return parser
 
+
+# A full disk, a read-only one, missing permissions, a disk quota: the command ends with one line.
+_DISK_ERRORS = (errno.ENOSPC, errno.EROFS, errno.EACCES, errno.EPERM, getattr(errno, "EDQUOT", errno.ENOSPC))
 
 # Commands that train: their CPU results are made bitwise reproducible (see _reproducible_process).
 _TRAINING_COMMANDS = ("train", "demo")
@@ -301,14 +323,28 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         from mvfan.engine.memory import retain_freed_memory
 
         retain_freed_memory()
+    from mvfan.reliability import Interrupted, stop_on_signals
+
     try:
-        return args.run(args)
+        # The first SIGINT or SIGTERM ends the command (training: at the next step boundary, saved).
+        with stop_on_signals():
+            return args.run(args)
     except MvfanError as err:
         print(f"mvfan {args.command}: error: {err}", file=sys.stderr)
         return 2
+    except Interrupted as err:
+        kept = "".join(f"; {note}" for note in err.notes)
+        print(f"mvfan {args.command}: interrupted by {err.name}{kept}", file=sys.stderr)
+        return err.status
     except KeyboardInterrupt:
         print(f"mvfan {args.command}: interrupted", file=sys.stderr)
         return 130
     except BrokenPipeError:
         return 0
+    except OSError as err:
+        if err.errno not in _DISK_ERRORS:
+            raise
+        # A write that no writer of mvfan names itself (they all should): still one line, not a traceback.
+        print(f"mvfan {args.command}: error: cannot write {err.filename or 'a file'}: {err.strerror}", file=sys.stderr)
+        return 2
 

@@ -66,7 +66,12 @@ def run(args: argparse.Namespace) -> int:
         retain_memory=not args.default_malloc,
         device=args.device, scaling=args.scaling, scaling_points=points, progress=not args.no_progress and not args.json,
     )
+    from mvfan.reliability import Interrupted
+
     log = (lambda msg: print(msg, file=sys.stderr)) if args.json else print
-    results = run_bench(opts, log=log)
+    try:
+        results = run_bench(opts, log=log)
+    except Interrupted as err:  # run_bench has stopped its worker processes and removed its inputs
+        raise err.note("no figures; the worker processes are stopped")
     print(json.dumps(results, indent=1) if args.json else format_results(results))
     return 0

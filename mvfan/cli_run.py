@@ -89,7 +89,7 @@ def run_train(args: argparse.Namespace) -> int:
     best = f"; best {summary.best['metric']} = {summary.best['value']:.2f} at step {summary.best['step']}" if summary.best else ""
     skipped = f"; {summary.skipped_steps} steps skipped (non-finite loss or gradient)" if summary.skipped_steps else ""
     print(f"{summary.run_dir}: {summary.steps} of {summary.total_steps} steps in {summary.wall_s:.0f} s{best}{skipped}")
-    return 130 if summary.interrupted else 0
+    return 128 + (summary.stop_signal or 2) if summary.interrupted else 0  # 130 for SIGINT, 143 for SIGTERM
 
 
 def _load(args: argparse.Namespace):
@@ -123,16 +123,22 @@ def add_predict(sub: argparse._SubParsersAction) -> None:
 
 
 def _clear_detection_folder(out: Path, overwrite: bool) -> None:
+    from mvfan.eval.detection_files import INCOMPLETE
+
     existing = sorted(p for p in out.glob("*") if p.suffix in (".txt", ".json")) if out.is_dir() else []
     if existing and not overwrite:
         raise MvfanError(f"--out {out}: holds {len(existing)} detection files already (e.g. {existing[0].name}); "
                          "they would join the evaluated frame set: use an empty folder or --overwrite")
-    for path in existing:
-        path.unlink()
+    try:
+        for path in existing + ([out / INCOMPLETE] if (out / INCOMPLETE).is_file() else []):
+            path.unlink()
+    except OSError as err:
+        raise MvfanError(f"--out {out}: cannot remove {err.filename}: {err.strerror or err}") from None
 
 
 def run_predict(args: argparse.Namespace) -> int:
-    from mvfan.engine.inference import predict_dataset, write_detection_files
+    from mvfan.engine.inference import iter_predictions, write_detection_files
+    from mvfan.reliability import Interrupted
 
     if not args.checkpoint:
         raise MvfanError("give --checkpoint CKPT")
@@ -143,11 +149,22 @@ def run_predict(args: argparse.Namespace) -> int:
         model.decode_kwargs["score_threshold"] = args.score_threshold
     out = Path(args.out)
     _clear_detection_folder(out, args.overwrite)
-    dets = predict_dataset(model, dataset, batch_size=args.batch_size, device=device, precision=precision,
-                           progress=not args.no_progress)
-    paths = write_detection_files(dataset, dets, out)
-    total = sum(len(d) for d in dets)
-    print(f"{out}: {len(paths)} detection files ({total} detections, {sum(1 for d in dets if len(d) == 0)} frames without any) "
+    counts = {"detections": 0, "empty": 0}
+
+    def counted(stream):
+        for det in stream:
+            counts["detections"] += len(det)
+            counts["empty"] += len(det) == 0
+            yield det
+
+    # Each frame's file is written as soon as it is predicted: memory stays that of one batch.
+    dets = iter_predictions(model, dataset, batch_size=args.batch_size, device=device, precision=precision,
+                            progress=not args.no_progress)
+    try:
+        paths = write_detection_files(dataset, counted(dets), out)
+    except Interrupted as err:
+        raise err.note(f"`mvfan predict ... --out {out} --overwrite` writes it again")
+    print(f"{out}: {len(paths)} detection files ({counts['detections']} detections, {counts['empty']} frames without any) "
           f"for split {args.split!r}")
     return 0
 
@@ -188,14 +205,19 @@ def add_visualize(sub: argparse._SubParsersAction) -> None:
 
 
 def run_visualize(args: argparse.Namespace) -> int:
+    from mvfan.reliability import Interrupted
     from mvfan.viz.figures import pick_frames, render_figures
 
     if not args.checkpoint:
         raise MvfanError("give --checkpoint CKPT")
     model, cfg, dataset, device, precision = _load(args)
     indices = pick_frames(dataset, args.frames, args.num_frames)
-    paths = render_figures(model, cfg, dataset, indices, Path(args.out), device=device, precision=precision,
-                           score_threshold=args.score_threshold)
+    try:
+        paths = render_figures(model, cfg, dataset, indices, Path(args.out), device=device, precision=precision,
+                               score_threshold=args.score_threshold)
+    except Interrupted as err:  # each figure is written whole or not at all
+        drawn = [dataset.frame_ids[i] for i in indices if (Path(args.out) / f"{dataset.frame_ids[i]}.png").is_file()]
+        raise err.note(f"{args.out} holds the figures drawn so far, each complete ({len(drawn)} of {len(indices)} asked for)")
     for path in paths:
         print(path)
     return 0
@@ -206,8 +228,8 @@ def add_demo(sub: argparse._SubParsersAction) -> None:
                        description="The whole pipeline in one command (what `make demo` runs): simulate a VoD-format "
                        "dataset, train the `demo` config (MVFAN at reduced size; bf16 where the CPU computes it natively, else fp32), evaluate it with the "
                        "VoD protocol, print the table, and write figures and a markdown report to --out.")
-    p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo); its data/, run/, detections/ "
-                   "and figures/ are replaced, other files are left alone")
+    p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo); its data/, run/, detections/, "
+                   "figures/, results.json, report.md and timings.json are replaced, other files are left alone")
     p.add_argument("--frames", type=int, default=None, help="simulated frames (default: the demo's)")
     p.add_argument("--max-steps", type=int, default=None, help="training steps (default: the demo config's)")
     p.add_argument("--device", help="cpu, cuda, cuda:N or mps")
@@ -243,8 +265,12 @@ def add_export(sub: argparse._SubParsersAction) -> None:
 
 def run_export(args: argparse.Namespace) -> int:
     from mvfan.engine.checkpoint import export_weights
+    from mvfan.reliability import Interrupted
 
-    path, src = export_weights(args.checkpoint, args.out, overwrite=args.overwrite)
+    try:
+        path, src = export_weights(args.checkpoint, args.out, overwrite=args.overwrite)
+    except Interrupted as err:  # the checkpoint is written to a temporary file and renamed: all or nothing
+        raise err.note(f"{args.out} was not written" + (" (the file there is as it was)" if Path(args.out).exists() else ""))
     where = f"step {src['step']}, epoch {src['epoch']}" if "step" in src and "epoch" in src else "no training position recorded"
     print(f"mvfan export: wrote {path} ({path.stat().st_size / 1e6:.1f} MB), the weights and config of {args.checkpoint} ({where})")
     return 0

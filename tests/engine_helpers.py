@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Dict, List, Optional
 
@@ -35,3 +37,102 @@ def run_mvfan(*args: str, env: Optional[Dict[str, str]] = None, check: bool = Tr
     if check and proc.returncode != 0:
         raise AssertionError(f"mvfan {' '.join(args)} exited {proc.returncode}:\n{proc.stdout}\n{proc.stderr}")
     return proc
+
+
+# --------------------------------------------------------------------------- processes of the signal tests
+
+
+class Launched:
+    """A command line started in a session of its own (its process group holds it and its workers, nothing else).
+
+    Output goes to files (no pipe can fill up); ``signal_group`` sends a signal the way a terminal's
+    Ctrl-C does, to every process of the group; ``members`` lists the group's live processes.
+    """
+
+    def __init__(self, args: List[str], work: Path, env: Optional[Dict[str, str]] = None, name: str = "cmd") -> None:
+        self.out_path, self.err_path = work / f"{name}.stdout", work / f"{name}.stderr"
+        with open(self.out_path, "w") as out, open(self.err_path, "w") as err:
+            self.proc = subprocess.Popen(mvfan_cmd(*args), cwd=PROJECT, env={**os.environ, **(env or {})}, stdout=out,
+                                         stderr=err, text=True, start_new_session=True, preexec_fn=_default_signals)
+        self.pgid = self.proc.pid
+
+    def signal_group(self, signum: int) -> None:
+        os.killpg(self.pgid, signum)
+
+    def members(self) -> List[int]:
+        return group_members(self.pgid)
+
+    def wait(self, timeout: float = 180) -> int:
+        return self.proc.wait(timeout=timeout)
+
+    @property
+    def stdout(self) -> str:
+        return self.out_path.read_text()
+
+    @property
+    def stderr(self) -> str:
+        return self.err_path.read_text()
+
+    def wait_until(self, condition, what: str, timeout: float = 180, poll: float = 0.01) -> None:
+        """Poll ``condition()`` until true; fail if the process ends first or the time runs out."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if condition():
+                return
+            if self.proc.poll() is not None:
+                raise AssertionError(f"the process ended (exit {self.proc.returncode}) before {what}:\n{self.stdout}\n{self.stderr}")
+            time.sleep(poll)
+        raise AssertionError(f"no {what} within {timeout} s")
+
+    def no_orphans_within(self, seconds: float = 10.0) -> float:
+        """Seconds until every process of the group has ended (fails after ``seconds``)."""
+        start = time.monotonic()
+        while self.members():
+            if time.monotonic() - start > seconds:
+                raise AssertionError(f"processes of the group still alive {seconds} s after the command: "
+                                     f"{[_cmdline(pid) for pid in self.members()]}")
+            time.sleep(0.05)
+        return time.monotonic() - start
+
+
+def _default_signals() -> None:
+    """In the child before exec: SIGINT and SIGTERM as a terminal leaves them (the tests may run in a background
+    job, whose SIGINT is ignored and would stay ignored until mvfan installs its handlers)."""
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_DFL)
+
+
+def group_members(pgid: int) -> List[int]:
+    """The live (not zombie) processes of process group ``pgid`` (Linux /proc)."""
+    found = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            stat = Path(f"/proc/{entry}/stat").read_text()
+        except OSError:
+            continue
+        fields = stat[stat.rindex(")") + 2:].split()  # state ppid pgrp ...
+        if int(fields[2]) == pgid and fields[0] not in ("Z", "X"):
+            found.append(int(entry))
+    return found
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")[:200]
+    except OSError:
+        return f"{pid} (gone)"
+
+
+def tiny_checkpoint(path: Path, data_root: Path, seed: int = 0) -> Path:
+    """A model-only checkpoint of the tiny MVFAN with random weights (inference does not care) and ``data.root``."""
+    import torch
+
+    from mvfan.config import config_to_dict, load_config
+    from mvfan.engine.checkpoint import save_checkpoint
+    from mvfan.model import build_model
+
+    cfg = load_config("vod_mvfan", TINY + [f"data.root={data_root}"])
+    torch.manual_seed(seed)
+    return save_checkpoint(path, {"config": config_to_dict(cfg), "model": build_model(cfg).state_dict()})

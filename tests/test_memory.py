@@ -97,8 +97,11 @@ def test_a_forked_worker_gives_back_the_parents_freed_heap():
 
 
 def test_mvfans_loaders_release_in_their_workers():
-    from mvfan.engine.inference import _batches
-    from mvfan.engine.memory import release_inherited_memory
+    import inspect
 
-    assert _batches(list(range(4)), [0, 1, 2, 3], 2, num_workers=1).worker_init_fn is release_inherited_memory
+    from mvfan.engine.inference import _batches
+    from mvfan.engine.runtime import init_loader_worker
+
+    assert _batches(list(range(4)), [0, 1, 2, 3], 2, num_workers=1).worker_init_fn is init_loader_worker
+    assert "release_inherited_memory(worker_id)" in inspect.getsource(init_loader_worker)
     assert _batches(list(range(4)), [0, 1, 2, 3], 2, num_workers=0).worker_init_fn is None

@@ -29,7 +29,7 @@ from mvfan.data.vod import VOD_DETECTION_CLASSES, VOD_REFERENCE_CALIB, VodDatase
 from mvfan.engine import checkpoint as ckpt
 from mvfan.engine.inference import write_detection_files
 from mvfan.errors import ConfigError, DataFormatError, MvfanError
-from mvfan.eval.detection_files import read_kitti_dir, write_astyx_detections, write_vod_detections
+from mvfan.eval.detection_files import INCOMPLETE, read_kitti_dir, write_astyx_detections, write_vod_detections
 from mvfan.sim import write_dataset
 from mvfan.structures import Detections
 from mvfan.viz.figures import render_figures
@@ -186,7 +186,8 @@ def test_predict_writer_refuses_unsafe_ids_before_writing(tmp_path, vod_root):
     dets = [Detections.empty(ds.frame_ids[0], VOD_DETECTION_CLASSES), Detections.empty("../../escaped", VOD_DETECTION_CLASSES)]
     with pytest.raises(MvfanError, match=r"'\.\./\.\./escaped' cannot be a file name"):
         write_detection_files(ds, dets, out)
-    assert files_under(tmp_path) == [out / f"{ds.frame_ids[0]}.txt"]  # the safe frame only, inside out/
+    # The safe frame only, inside out/, with the marker that the folder was left incomplete.
+    assert set(files_under(tmp_path)) == {out / f"{ds.frame_ids[0]}.txt", out / INCOMPLETE}
 
 
 def test_detection_reader_refuses_path_like_listed_ids(tmp_path):

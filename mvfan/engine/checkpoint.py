@@ -15,6 +15,7 @@ never unpickles code: a file holding anything but tensors and plain containers i
 
 from __future__ import annotations
 
+import io
 import os
 import pickle
 import random
@@ -27,7 +28,7 @@ import torch
 
 from mvfan import __version__
 from mvfan.config import Config, config_from_dict
-from mvfan.engine.runtime import kill_point
+from mvfan.reliability import kill_point, write_fault
 from mvfan.errors import MvfanError, PathLike
 
 __all__ = ["CheckpointError", "capture_rng", "export_weights", "load_checkpoint", "load_model", "remove_stale_temporaries",
@@ -42,26 +43,53 @@ class CheckpointError(MvfanError):
 
 
 def save_checkpoint(path: PathLike, state: Dict[str, Any]) -> Path:
-    """Write ``state`` (plus the format header) to ``path`` atomically; returns the path."""
+    """Write ``state`` (plus the format header) to ``path`` atomically; returns the path.
+
+    The file is serialised in memory first and then written with plain writes, so that a full,
+    read-only or protected disk gives its own cause (torch.save writing to a file reports only "file
+    write failed"). Whatever fails (the disk, an interruption), the temporary file is removed and
+    the previous checkpoint at ``path`` stays as it was.
+
+    Raises:
+        CheckpointError: the folder or the file cannot be written (``cannot write checkpoint PATH: CAUSE``).
+    """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     payload = {"format": FORMAT, "version": VERSION, "mvfan_version": __version__, **state}
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
+    data = buffer.getbuffer()
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_fault(path)  # a test hook: a full or read-only disk
         with open(tmp, "wb") as fh:
-            torch.save(payload, fh)
-            kill_point("checkpoint")  # a test hook; the file may still lack its buffered tail here
+            half = len(data) // 2
+            fh.write(data[:half])
+            fh.flush()
+            kill_point("checkpoint")  # a test hook: the file half written
+            fh.write(data[half:])
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
     except OSError as err:
-        tmp.unlink(missing_ok=True)
+        _remove_quietly(tmp)
         raise CheckpointError(f"cannot write checkpoint {path}: {err.strerror or err}") from None
     except BaseException:
-        tmp.unlink(missing_ok=True)
+        _remove_quietly(tmp)
         raise
+    finally:
+        del data
+        buffer.close()
     _fsync_dir(path.parent)
     return path
+
+
+def _remove_quietly(path: Path) -> None:
+    """Remove a temporary file if it is there (a read-only disk refuses even that: nothing to remove then)."""
+    try:
+        path.unlink(missing_ok=True)
+    except OSError:
+        pass
 
 
 def remove_stale_temporaries(folder: PathLike) -> List[Path]:
@@ -72,7 +100,10 @@ def remove_stale_temporaries(folder: PathLike) -> List[Path]:
     removed = []
     for path in sorted(Path(folder).glob(".*.tmp-*")):
         if path.is_file():
-            path.unlink(missing_ok=True)
+            try:
+                path.unlink(missing_ok=True)
+            except OSError:  # a read-only disk: the next write reports it
+                continue
             removed.append(path)
     return removed
 

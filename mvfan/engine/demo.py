@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
+import signal
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +23,8 @@ from typing import List, Optional
 
 from mvfan.config import load_config
 from mvfan.errors import MvfanError
+from mvfan.reliability import Interrupted
+from mvfan.sim.files import write_output
 
 __all__ = ["DemoOptions", "run_demo"]
 
@@ -49,7 +52,13 @@ def _prepare(out: Path) -> None:
         raise MvfanError(f"--out {out}: exists and is not a folder")
     for name in ("data", "run", "detections", "figures"):
         shutil.rmtree(out / name, ignore_errors=True)
-    out.mkdir(parents=True, exist_ok=True)
+    # The last run's results go too: an interrupted demo must not leave them beside its new, partial data.
+    for name in ("results.json", "report.md", "timings.json"):
+        (out / name).unlink(missing_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise MvfanError(f"--out {out}: cannot create it: {err.strerror or err}") from None
 
 
 def run_demo(opts: DemoOptions) -> Path:
@@ -73,7 +82,11 @@ def run_demo(opts: DemoOptions) -> Path:
     timings = {}
     t0 = time.perf_counter()
     print(f"mvfan demo: simulating {opts.frames} VoD-format frames into {out / 'data'}")
-    sim = write_dataset("vod", out / "data", opts.frames, seed=opts.seed, progress=opts.progress)
+    try:
+        sim = write_dataset("vod", out / "data", opts.frames, seed=opts.seed, progress=opts.progress)
+    except Interrupted as err:
+        raise err.note(f"the simulated data in {out / 'data'} is incomplete (no split lists): `mvfan demo --out {out}` "
+                       "starts the demo afresh")
     timings["simulate"] = time.perf_counter() - t0
 
     overrides = [f"train.seed={opts.seed}"] + ([f"train.max_steps={opts.max_steps}"] if opts.max_steps else [])
@@ -83,24 +96,37 @@ def run_demo(opts: DemoOptions) -> Path:
     t1 = time.perf_counter()
     print(f"mvfan demo: training the `{DEMO_CONFIG}` config (MVFAN at reduced size, {precision}: {why}) for "
           f"{cfg.train.max_steps} steps of {cfg.train.batch_size} frames")
-    summary = train(cfg, out / "run", RunOptions(data_root=str(out / "data"), device=opts.device, progress=opts.progress),
-                    overwrite=True)
+    try:
+        summary = train(cfg, out / "run", RunOptions(data_root=str(out / "data"), device=opts.device, progress=opts.progress),
+                        overwrite=True)
+    except Interrupted as err:  # before training's first step (its start-up check)
+        raise err.note(f"`mvfan demo --out {out}` starts the demo afresh")
     timings["train"] = time.perf_counter() - t1
+    if summary.interrupted:  # a signal stopped the training, saved: the demo ends here, it does not go on with that model
+        last = out / "run" / "checkpoints" / "last.pt"
+        kept = (f"{last} holds the training at step {summary.steps} of {summary.total_steps}: `mvfan train --resume "
+                f"{out / 'run'}` continues it" if last.is_file() else "no checkpoint was written")
+        raise Interrupted(summary.stop_signal or signal.SIGINT).note(
+            f"the demo stopped during training; {kept}; `mvfan demo --out {out}` starts the demo afresh")
 
     t2 = time.perf_counter()
-    model, cfg, _ = load_model(out / "run" / "checkpoints" / "last.pt", device)
-    val = build_dataset(cfg, cfg.data.val_split, train=False, root=cfg.data.root)
-    dets = predict_dataset(model, val, batch_size=cfg.train.batch_size, device=device, precision=precision,
-                           progress=opts.progress, desc="predict")
-    write_detection_files(val, dets, out / "detections")
-    result = evaluate_detections(val, dets)
-    result.write_json(out / "results.json")
-    timings["evaluate"] = time.perf_counter() - t2
+    try:
+        model, cfg, _ = load_model(out / "run" / "checkpoints" / "last.pt", device)
+        val = build_dataset(cfg, cfg.data.val_split, train=False, root=cfg.data.root)
+        dets = predict_dataset(model, val, batch_size=cfg.train.batch_size, device=device, precision=precision,
+                               progress=opts.progress, desc="predict")
+        write_detection_files(val, dets, out / "detections")
+        result = evaluate_detections(val, dets)
+        result.write_json(out / "results.json")
+        timings["evaluate"] = time.perf_counter() - t2
 
-    t3 = time.perf_counter()
-    figures = render_figures(model, cfg, val, pick_frames(val, [], opts.num_figures), out / "figures", device=device,
-                             precision=precision, score_threshold=opts.score_threshold,
-                             detections={d.frame_id: d for d in dets})
+        t3 = time.perf_counter()
+        figures = render_figures(model, cfg, val, pick_frames(val, [], opts.num_figures), out / "figures", device=device,
+                                 precision=precision, score_threshold=opts.score_threshold,
+                                 detections={d.frame_id: d for d in dets})
+    except Interrupted as err:
+        raise err.note(f"the training finished ({out / 'run' / 'checkpoints' / 'last.pt'}); the evaluation, detections or "
+                       f"figures are not complete: `mvfan demo --out {out}` runs the demo again")
     timings["figures"] = time.perf_counter() - t3
     timings["total"] = time.perf_counter() - t0
 
@@ -145,6 +171,6 @@ def _report(out: Path, cfg, sim, summary, result, table: str, figures: List[Path
     lines += ["", "Files: `run/` (checkpoints, metrics.jsonl, tensorboard/), `detections/` (KITTI result files), "
               "`results.json` (the evaluation), `data/` (the simulated dataset).", ""]
     path = out / "report.md"
-    path.write_text("\n".join(lines), encoding="utf-8")
-    (out / "timings.json").write_text(json.dumps({k: round(v, 2) for k, v in timings.items()}, indent=2) + "\n", encoding="utf-8")
+    write_output(path, "\n".join(lines), "the report")
+    write_output(out / "timings.json", json.dumps({k: round(v, 2) for k, v in timings.items()}, indent=2) + "\n", "the timings")
     return path

@@ -16,10 +16,12 @@ from __future__ import annotations
 
 import json
 import os
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Dict, Iterator, Optional, Tuple
 
 from mvfan.errors import MvfanError
+from mvfan.reliability import write_fault
 
 __all__ = ["MetricsLogger", "flatten_metrics", "read_metrics"]
 
@@ -65,20 +67,39 @@ class MetricsLogger:
             self._truncate_after(resume_step, drop_val_at)
         from torch.utils.tensorboard import SummaryWriter
 
+        self.tensorboard = run_dir / "tensorboard"
         # purge_step drops events logged after the checkpoint by the interrupted run.
-        self.writer = SummaryWriter(str(run_dir / "tensorboard"), purge_step=None if resume_step is None else resume_step + 1)
+        with self._tensorboard_errors():
+            self.writer = SummaryWriter(str(self.tensorboard), purge_step=None if resume_step is None else resume_step + 1)
 
     def _truncate_after(self, step: int, drop_val_at: Optional[int] = None) -> None:
         kept = [r for r in read_metrics(self.path) if int(r.get("step", 0)) <= step
                 and not (r.get("kind") == "val" and r.get("step") == drop_val_at)]
         tmp = self.path.with_name(self.path.name + ".tmp")
-        tmp.write_text("".join(json.dumps(r) + "\n" for r in kept), encoding="utf-8")
-        os.replace(tmp, self.path)
+        try:
+            write_fault(self.path)  # a test hook: a full or read-only disk
+            tmp.write_text("".join(json.dumps(r) + "\n" for r in kept), encoding="utf-8")
+            os.replace(tmp, self.path)
+        except OSError as err:  # the old file stays as it was
+            try:
+                tmp.unlink(missing_ok=True)
+            except OSError:
+                pass
+            raise MvfanError(f"cannot write {self.path}: {err.strerror or err}") from None
+
+    @contextmanager
+    def _tensorboard_errors(self) -> Iterator[None]:
+        """TensorBoard writes in a thread of its own and raises its failure at a later call: as one MvfanError."""
+        try:
+            yield
+        except OSError as err:
+            raise MvfanError(f"cannot write TensorBoard events in {self.tensorboard}: {err.strerror or err}") from None
 
     def log(self, record: Dict[str, Any]) -> None:
         if not self.enabled:
             return
         try:
+            write_fault(self.path)  # a test hook: a full or read-only disk
             with open(self.path, "a", encoding="utf-8") as fh:
                 fh.write(json.dumps(record) + "\n")
         except OSError as err:
@@ -86,14 +107,23 @@ class MetricsLogger:
         step = int(record.get("step", 0))
         kind = record.get("kind", "train")
         scalars = {k: v for k, v in record.items() if k not in ("kind", "step", "epoch", "split", "headline", "metrics")}
-        for name, value in flatten_metrics(scalars, kind):
-            self.writer.add_scalar(name, value, step)
-        if "metrics" in record:
-            for name, value in flatten_metrics(record["metrics"], kind):
+        with self._tensorboard_errors():
+            write_fault(self.tensorboard)
+            for name, value in flatten_metrics(scalars, kind):
                 self.writer.add_scalar(name, value, step)
+            if "metrics" in record:
+                for name, value in flatten_metrics(record["metrics"], kind):
+                    self.writer.add_scalar(name, value, step)
 
-    def close(self) -> None:
-        if self.writer is not None:
-            self.writer.flush()
-            self.writer.close()
-            self.writer = None
+    def close(self, quiet: bool = False) -> None:
+        """Flush and close the TensorBoard writer; ``quiet``: ignore its failure (the run is failing already)."""
+        if self.writer is None:
+            return
+        writer, self.writer = self.writer, None
+        try:
+            with self._tensorboard_errors():
+                writer.flush()
+                writer.close()
+        except MvfanError:
+            if not quiet:
+                raise

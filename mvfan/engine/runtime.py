@@ -1,38 +1,71 @@
 """How a training process runs: stopping at a step boundary on a signal, deterministic CPU kernels,
-steps skipped for non-finite values, and the kill points of the kill / resume tests."""
+and steps skipped for non-finite values (the kill points of the kill / resume tests: mvfan.reliability)."""
 
 from __future__ import annotations
 
-import os
 import signal
 import threading
 from contextlib import contextmanager
-from typing import Any, Callable, Dict, List
+from typing import Any, Callable, Dict, Iterator, List
 
 import torch
 
-from mvfan.errors import MvfanError
+# The kill points live with the other test hooks; imported from here by older code and tests.
+from mvfan.engine.memory import release_inherited_memory
+from mvfan.reliability import KILL_ENV, STOP_SIGNALS, Interrupted, kill_point, quiet_worker_signals
 
-__all__ = ["KILL_ENV", "NonFiniteSteps", "StopFlag", "deterministic_on_cpu", "kill_point", "snapshot_batchnorm"]
+__all__ = ["KILL_ENV", "NonFiniteSteps", "StopFlag", "deterministic_on_cpu", "init_loader_worker", "kill_point", "snapshot_batchnorm"]
+
+
+def init_loader_worker(worker_id: int = 0) -> None:
+    """The ``worker_init_fn`` of mvfan's DataLoaders: signals left to the main process, inherited heap released.
+
+    SIGINT is ignored and SIGTERM ends the worker quietly (mvfan.reliability.quiet_worker_signals),
+    so that a Ctrl-C or a scheduler's SIGTERM to the process group is handled by the main process
+    alone, which then shuts its workers down; the free heap pages of the parent are handed back
+    (mvfan.engine.memory.release_inherited_memory).
+    """
+    quiet_worker_signals()
+    release_inherited_memory(worker_id)
 
 
 class StopFlag:
-    """SIGINT / SIGTERM ask the loop to stop at the next step boundary and save; a second one aborts."""
+    """SIGINT / SIGTERM ask the loop to stop at the next step boundary and save; a second one aborts.
+
+    Inside :meth:`abortable` (a validation: nothing there is lost, ``--resume`` repeats it) the
+    first signal raises :class:`mvfan.reliability.Interrupted` at once. ``signum`` is the signal
+    that asked to stop (0: none).
+    """
 
     def __init__(self) -> None:
         self.requested = False
+        self.signum = 0
+        self._abortable = False
         self._saved: Dict[int, Any] = {}
 
     def __enter__(self) -> "StopFlag":
         if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
+            for sig in STOP_SIGNALS:
                 self._saved[sig] = signal.signal(sig, self._handle)
         return self
 
     def _handle(self, signum, frame) -> None:
-        if self.requested:
-            raise KeyboardInterrupt
+        first = not self.requested
         self.requested = True
+        self.signum = self.signum or signum
+        if not first or self._abortable:
+            raise Interrupted(signum)
+
+    @contextmanager
+    def abortable(self) -> Iterator[None]:
+        """A stretch that a signal may end at once (raising Interrupted), also one that came just before it."""
+        if self.requested:
+            raise Interrupted(self.signum)
+        self._abortable = True
+        try:
+            yield
+        finally:
+            self._abortable = False
 
     def __exit__(self, *exc) -> None:
         for sig, handler in self._saved.items():
@@ -108,38 +141,3 @@ def snapshot_batchnorm(model: torch.nn.Module) -> Callable[[], None]:
                 buf.copy_(copy)
 
     return restore
-
-
-# --------------------------------------------------------------------------- kill points (tests only)
-
-KILL_ENV = "MVFAN_TEST_KILL_AT"
-KILL_POINTS = ("step", "checkpoint", "validation")
-_passed: Dict[str, int] = {}
-
-
-def kill_point(name: str) -> None:
-    """A place where the kill / resume tests can stop this process with SIGKILL.
-
-    With ``MVFAN_TEST_KILL_AT=NAME:N`` in the environment the process kills itself (SIGKILL, no
-    clean-up) the N-th time it passes the point NAME: ``step`` (between backward and the
-    optimizer update), ``checkpoint`` (a checkpoint half written to its temporary file) or
-    ``validation`` (predictions made, not yet scored). Without the variable, as always outside
-    tests, this does nothing.
-    """
-    spec = os.environ.get(KILL_ENV)
-    if not spec:
-        return
-    target, count = _parse_kill_spec(spec)
-    if target != name:
-        return
-    _passed[name] = _passed.get(name, 0) + 1
-    if _passed[name] == count:
-        os.kill(os.getpid(), signal.SIGKILL)
-
-
-def _parse_kill_spec(spec: str) -> tuple:
-    name, _, count = spec.partition(":")
-    if name not in KILL_POINTS or not count.isdigit() or int(count) < 1:
-        raise MvfanError(f"environment variable {KILL_ENV}={spec!r}: expected NAME:N with NAME one of "
-                         f"{', '.join(KILL_POINTS)} and N >= 1 (a test hook; unset it to train normally)")
-    return name, int(count)

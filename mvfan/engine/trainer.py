@@ -48,16 +48,16 @@ from mvfan.engine.inference import predict_dataset
 from mvfan.engine.logging import MetricsLogger
 from mvfan.engine.kernels import KernelPlan, apply_plan, choose_plan
 from mvfan.engine.machine import describe
-from mvfan.engine.memory import release_inherited_memory
 from mvfan.engine.precision import autocast, check_precision, make_grad_scaler, resolve_precision
-from mvfan.engine.runtime import NonFiniteSteps, StopFlag, deterministic_on_cpu, kill_point, snapshot_batchnorm
+from mvfan.engine.runtime import NonFiniteSteps, StopFlag, deterministic_on_cpu, init_loader_worker, kill_point, snapshot_batchnorm
 from mvfan.engine.sampler import TrainBatchSampler, steps_per_epoch
 from mvfan.errors import MvfanError
 from mvfan.eval.protocol import HEADLINE_METRIC, ProtocolResult, metric_at
 from mvfan.eval.run import evaluate_detections
 from mvfan.model import build_model
 from mvfan.model.norm import recompute_batchnorm_stats
-from mvfan.sim.files import write_atomic
+from mvfan.reliability import Interrupted
+from mvfan.sim.files import write_output
 
 __all__ = ["NonFiniteStepsError", "RunOptions", "TrainSummary", "Trainer", "train"]
 
@@ -101,6 +101,7 @@ class TrainSummary:
     skipped_steps: int
     interrupted: bool = False
     is_main: bool = True
+    stop_signal: int = 0  # the signal that stopped an interrupted run (SIGINT, SIGTERM)
 
 
 def prepare_run_dir(run_dir: Path, overwrite: bool) -> None:
@@ -113,14 +114,17 @@ def prepare_run_dir(run_dir: Path, overwrite: bool) -> None:
     if (run_dir / "checkpoints" / "best.pt").exists() and not overwrite:
         raise MvfanError(f"--out {run_dir}: holds checkpoints/best.pt but no last.pt (not resumable); --overwrite starts afresh")
     # Without last.pt, what is there is the log of a run killed before its first checkpoint: it goes too.
-    if overwrite or any((run_dir / name).exists() for name in RUN_ARTEFACTS):
-        for name in RUN_ARTEFACTS:
-            path = run_dir / name
-            if path.is_dir():
-                shutil.rmtree(path)
-            elif path.exists():
-                path.unlink()
-    run_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        if overwrite or any((run_dir / name).exists() for name in RUN_ARTEFACTS):
+            for name in RUN_ARTEFACTS:
+                path = run_dir / name
+                if path.is_dir():
+                    shutil.rmtree(path)
+                elif path.exists():
+                    path.unlink()
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise MvfanError(f"--out {run_dir}: cannot prepare the run folder: {err.filename or run_dir}: {err.strerror or err}") from None
 
 
 class Trainer:
@@ -177,6 +181,7 @@ class Trainer:
         self.logger = MetricsLogger(run_dir, enabled=ctx.is_main, resume_step=self.step if resume_state is not None else None,
                                     drop_val_at=self.step if self.pending_validation else None)
         self.probe = self._attention_probe(options.data_root or cfg.data.root) if ctx.is_main else None
+        self.stop: Optional[StopFlag] = None  # set while run() runs
 
     def _measured_feature_norm(self, cfg: Config) -> Config:
         """``cfg`` with ``data.feature_norm_from_train`` measured on the training split and moved into ``feature_norm``."""
@@ -189,7 +194,7 @@ class Trainer:
         data = dataclasses.replace(d, feature_norm={**dict(d.feature_norm), **stats}, feature_norm_from_train=())
         cfg = dataclasses.replace(cfg, data=data)
         if self.ctx.is_main:
-            write_atomic(self.run_dir / "config.yaml", dump_config(cfg))
+            write_output(self.run_dir / "config.yaml", dump_config(cfg), "the run's config")
         return cfg
 
     def _attention_probe(self, root: Optional[str]) -> Optional[AttentionProbe]:
@@ -244,7 +249,7 @@ class Trainer:
             sessions = []
         record["sessions"] = sessions + [{"started_at_step": self.step, "time": time.strftime("%Y-%m-%d %H:%M:%S"),
                                           "machine": machine.as_dict()}]
-        write_atomic(path, json.dumps(record, indent=1) + "\n")
+        write_output(path, json.dumps(record, indent=1) + "\n", "the run's runtime record")
 
     # ------------------------------------------------------------------ state
 
@@ -334,7 +339,7 @@ class Trainer:
                                     rank=rank, world_size=world, start_step=start_step)
         return torch.utils.data.DataLoader(self.train_ds, batch_sampler=sampler, collate_fn=collate,
                                            num_workers=self.num_workers, pin_memory=self.device.type == "cuda",
-                                           worker_init_fn=release_inherited_memory if self.num_workers else None)
+                                           worker_init_fn=init_loader_worker if self.num_workers else None)
 
     def train_step(self, micro_batches: List[Any], diagnose: bool = False) -> Dict[str, float]:
         """One optimizer step over this rank's micro-batches; returns the losses averaged over ranks.
@@ -475,7 +480,9 @@ class Trainer:
             return None
         self.pending_validation = True
         self.save_last(elapsed())
-        result = self.validate(elapsed)
+        # A signal ends the validation at once: last.pt, just saved, marks it pending and --resume repeats it.
+        with self.stop.abortable() if self.stop is not None else nullcontext():
+            result = self.validate(elapsed)
         self.pending_validation = False
         self.save_last(elapsed())
         return result
@@ -497,7 +504,10 @@ class Trainer:
         bar = tqdm(total=self.total_steps, initial=self.step, desc="train", unit="step", dynamic_ncols=True,
                    disable=not (self.options.progress and self.ctx.is_main))
         interrupted = False
+        aborted: Optional[Interrupted] = None  # a signal that ended a validation, or a second one
+        failed = True
         with StopFlag() as stop:
+            self.stop = stop
             try:
                 if self.pending_validation:  # the run stopped inside this validation: run it first
                     final = self.checkpointed_validation(elapsed)
@@ -506,6 +516,11 @@ class Trainer:
                     loader = iter(self._loader(self.epoch, self.step_in_epoch))
                     n_micro = t.batch_size // self.ctx.world_size // self.micro
                     while self.step_in_epoch < self.steps_per_epoch and self.step < self.total_steps:
+                        # A signal that came during a checkpoint write or a validation's bookkeeping: stop before the
+                        # next step (with several processes the flag is only acted on once reduced, below).
+                        if stop.requested and not self.ctx.distributed:
+                            interrupted = True
+                            break
                         tick = time.perf_counter()
                         log_now = (self.step + 1) % t.log_every_steps == 0 or self.step + 1 == self.total_steps
                         stats = self.train_step([next(loader) for _ in range(n_micro)], diagnose=log_now)
@@ -543,14 +558,32 @@ class Trainer:
                     final = self.checkpointed_validation(elapsed)
                 else:
                     self.save_last(elapsed())
+                failed = False
+            except Interrupted as err:  # nothing is saved now: last.pt holds what the message says
+                aborted, interrupted, failed = err, True, False
             finally:
                 bar.close()
-                self.logger.close()
+                self.logger.close(quiet=failed)
         if interrupted and self.ctx.is_main:
-            print(f"mvfan train: stopped at step {self.step} of {self.total_steps}; the checkpoint is saved: "
-                  f"`mvfan train --resume {self.run_dir}` continues the run")
+            print(self._stop_message(aborted))
         return TrainSummary(self.run_dir, self.step, self.total_steps, self.best, final, elapsed(), self.nonfinite.total, interrupted,
-                            is_main=self.ctx.is_main)
+                            is_main=self.ctx.is_main, stop_signal=stop.signum if interrupted else 0)
+
+    def _stop_message(self, aborted: Optional[Interrupted]) -> str:
+        """What a stopped run kept and how to continue it."""
+        resume = f"`mvfan train --resume {self.run_dir}`"
+        if aborted is None:
+            return (f"mvfan train: stopped at step {self.step} of {self.total_steps}; the checkpoint is saved: "
+                    f"{resume} continues the run")
+        last = self.run_dir / "checkpoints" / "last.pt"
+        if not last.is_file():
+            return (f"mvfan train: stopped by {aborted.name} at step {self.step} of {self.total_steps}, before the first "
+                    f"checkpoint; nothing to resume: the same command starts the run afresh")
+        if self.pending_validation and self.saved_step == self.step:
+            return (f"mvfan train: stopped by {aborted.name} during the validation at step {self.step} of {self.total_steps}; "
+                    f"{last} holds step {self.step}, saved before it: {resume} repeats the validation and continues the run")
+        return (f"mvfan train: stopped by a second {aborted.name} at step {self.step} of {self.total_steps}; {last} holds step "
+                f"{self.saved_step}: {resume} continues from there")
 
     def _stop_nonfinite(self, elapsed: float) -> None:
         """Save (skipped steps changed no parameter, so this is the last good state) and stop the run."""
@@ -566,7 +599,10 @@ class Trainer:
 
 def _eval_path(run_dir: Path, step: int) -> Path:
     path = run_dir / "eval" / f"step_{step:06d}.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise MvfanError(f"cannot create {path.parent}: {err.strerror or err}") from None
     return path
 
 
@@ -574,33 +610,45 @@ def train(cfg: Optional[Config], run_dir: Path, options: RunOptions = RunOptions
           overwrite: bool = False) -> TrainSummary:
     """Train ``cfg`` into ``run_dir``, or (``resume=True``) continue the run saved there.
 
-    Under ``torchrun`` each process calls this; rank 0 logs and writes files.
+    Under ``torchrun`` each process calls this; rank 0 logs and writes files. A signal during the
+    training loop stops it at a step boundary, saved (the summary says so); one before the loop
+    (start-up: data check, kernel measurements) raises :class:`mvfan.reliability.Interrupted`.
     """
     run_dir = Path(run_dir)
     ctx = setup(options.device)
     try:
-        state = None
+        return _train(cfg, run_dir, options, ctx, resume, overwrite)
+    except Interrupted as err:  # before the loop: nothing saved by this process
         if resume:
-            path = run_dir / "checkpoints" / "last.pt"
-            if not path.is_file():
-                raise MvfanError(f"--resume {run_dir}: no checkpoints/last.pt there (is it a run folder?)")
-            state = ckpt.load_checkpoint(path)
-            cfg = ckpt.checkpoint_config(state, path)
-            if ctx.is_main:  # a kill inside save_checkpoint leaves its temporary file
-                ckpt.remove_stale_temporaries(path.parent)
-            # A run started with --no-val stays without validation when resumed.
-            options = dataclasses.replace(options, validate=options.validate and bool(state.get("validate", True)))
-        elif ctx.is_main:
-            prepare_run_dir(run_dir, overwrite)
-        if cfg is None or cfg.model is None:
-            raise MvfanError("the config has no model section; use a model config such as vod_mvfan (`mvfan configs` lists them)")
-        if options.data_root:
-            # The stored config names the data it was trained on, so predict / evaluate need no --data-root.
-            cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, root=str(Path(options.data_root).resolve())))
-        if ctx.is_main:
-            (run_dir / "config.yaml").write_text(dump_config(cfg), encoding="utf-8")
-        with deterministic_on_cpu(ctx.device):
-            trainer = Trainer(cfg, run_dir, options, ctx, resume_state=state)
-            return trainer.run()
+            err.note(f"{run_dir / 'checkpoints' / 'last.pt'} is unchanged: `mvfan train --resume {run_dir}` continues the run")
+        else:
+            err.note("the run stopped before its first checkpoint: the same command starts it afresh")
+        raise
     finally:
         teardown(ctx)
+
+
+def _train(cfg: Optional[Config], run_dir: Path, options: RunOptions, ctx: DistContext, resume: bool,
+           overwrite: bool) -> TrainSummary:
+    state = None
+    if resume:
+        path = run_dir / "checkpoints" / "last.pt"
+        if not path.is_file():
+            raise MvfanError(f"--resume {run_dir}: no checkpoints/last.pt there (is it a run folder?)")
+        state = ckpt.load_checkpoint(path)
+        cfg = ckpt.checkpoint_config(state, path)
+        if ctx.is_main:  # a kill inside save_checkpoint leaves its temporary file
+            ckpt.remove_stale_temporaries(path.parent)
+        # A run started with --no-val stays without validation when resumed.
+        options = dataclasses.replace(options, validate=options.validate and bool(state.get("validate", True)))
+    elif ctx.is_main:
+        prepare_run_dir(run_dir, overwrite)
+    if cfg is None or cfg.model is None:
+        raise MvfanError("the config has no model section; use a model config such as vod_mvfan (`mvfan configs` lists them)")
+    if options.data_root:
+        # The stored config names the data it was trained on, so predict / evaluate need no --data-root.
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, root=str(Path(options.data_root).resolve())))
+    if ctx.is_main:
+        write_output(run_dir / "config.yaml", dump_config(cfg), "the run's config")
+    with deterministic_on_cpu(ctx.device):
+        return Trainer(cfg, run_dir, options, ctx, resume_state=state).run()

@@ -24,8 +24,11 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
+import time
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence
+from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional, Sequence
 
 import numpy as np
 
@@ -33,13 +36,14 @@ from mvfan.data.astyx import ASTYX_CLASSES, AstyxObject, json_number, parse_asty
 from mvfan.data.dataset import is_frame_id
 from mvfan.data.kitti_format import DONTCARE, KittiObject, VodCalibration, parse_label_line, radar_to_camera_boxes, read_text
 from mvfan.errors import DataFormatError, MvfanError, PathLike
-from mvfan.sim.files import write_atomic
+from mvfan.reliability import Interrupted
+from mvfan.sim.files import write_atomic, write_output
 from mvfan.structures import Detections
 
 __all__ = [
-    "ScoredAstyxObject", "astyx_detection_json", "astyx_detection_records", "frame_file", "read_astyx_dir", "read_kitti_dir",
-    "vod_detection_objects", "vod_detection_records", "write_astyx_detection_file", "write_astyx_detections",
-    "write_vod_detection_file", "write_vod_detections", "yaw_to_quaternion",
+    "INCOMPLETE", "ScoredAstyxObject", "astyx_detection_json", "astyx_detection_records", "check_complete", "frame_file",
+    "read_astyx_dir", "read_kitti_dir", "vod_detection_objects", "vod_detection_records", "write_astyx_detection_file", "write_astyx_detections",
+    "write_vod_detection_file", "write_vod_detections", "writing_detection_folder", "yaw_to_quaternion",
 ]
 
 UNKNOWN = -1  # truncation / occlusion of a detection: KITTI and OpenPCDet result files write -1
@@ -104,13 +108,15 @@ def write_vod_detection_file(path: PathLike, detections: Detections, calib: VodC
 
 
 def write_vod_detections(out_dir: PathLike, detections: Iterable[Detections],
-                         calib_for: Callable[[str], VodCalibration]) -> List[Path]:
+                         calib_for: Callable[[str], VodCalibration], expected: Optional[int] = None) -> List[Path]:
     """Write ``<out_dir>/<frame_id>.txt`` for every frame; returns the paths in input order.
 
     ``calib_for(frame_id)`` gives the frame's calibration (e.g. ``VodDataset.load_calib``). Files of
     other frames already in ``out_dir`` are left alone (and would join the devkit's frame set).
+    While it writes, ``out_dir/INCOMPLETE`` marks the folder (:func:`writing_detection_folder`);
+    ``expected`` (the number of frames, when known) goes into that marker.
     """
-    return _write_all(out_dir, detections, ".txt", lambda p, d: write_vod_detection_file(p, d, calib_for(d.frame_id)))
+    return _write_all(out_dir, detections, ".txt", lambda p, d: write_vod_detection_file(p, d, calib_for(d.frame_id)), expected)
 
 
 def read_kitti_dir(directory: PathLike, frame_ids: Optional[Sequence[str]] = None,
@@ -187,9 +193,9 @@ def write_astyx_detection_file(path: PathLike, detections: Detections) -> None:
     _write(Path(path), astyx_detection_json(detections))
 
 
-def write_astyx_detections(out_dir: PathLike, detections: Iterable[Detections]) -> List[Path]:
-    """Write ``<out_dir>/<frame_id>.json`` for every frame; returns the paths in input order."""
-    return _write_all(out_dir, detections, ".json", write_astyx_detection_file)
+def write_astyx_detections(out_dir: PathLike, detections: Iterable[Detections], expected: Optional[int] = None) -> List[Path]:
+    """Write ``<out_dir>/<frame_id>.json`` for every frame; returns the paths in input order (marked as for VoD)."""
+    return _write_all(out_dir, detections, ".json", write_astyx_detection_file, expected)
 
 
 def read_astyx_dir(directory: PathLike, frame_ids: Optional[Sequence[str]] = None,
@@ -230,10 +236,7 @@ def _scored_object(obj: Any, path: Path, index: int, require_score: bool) -> Sco
 
 
 def _write(path: Path, text: str) -> None:
-    try:
-        write_atomic(path, text)
-    except OSError as err:
-        raise MvfanError(f"cannot write detection file {err.filename or path}: {err.strerror or err}") from None
+    write_output(path, text, "detection file")
 
 
 def make_detection_folder(out_dir: PathLike) -> Path:
@@ -249,18 +252,77 @@ def make_detection_folder(out_dir: PathLike) -> Path:
 
 
 def _write_all(out_dir: PathLike, detections: Iterable[Detections], suffix: str,
-               write_one: Callable[[Path, Detections], None]) -> List[Path]:
+               write_one: Callable[[Path, Detections], None], expected: Optional[int] = None) -> List[Path]:
     out = make_detection_folder(out_dir)
     paths: List[Path] = []
     seen = set()
-    for det in detections:
-        path = frame_file(out, det.frame_id, suffix)
-        if det.frame_id in seen:
-            raise MvfanError(f"detections: frame {det.frame_id!r} given twice; one file a frame")
-        seen.add(det.frame_id)
-        write_one(path, det)
-        paths.append(path)
+    with writing_detection_folder(out, lambda: len(paths), expected):
+        for det in detections:  # may be computed as they come (mvfan.engine.inference.iter_predictions)
+            path = frame_file(out, det.frame_id, suffix)
+            if det.frame_id in seen:
+                raise MvfanError(f"detections: frame {det.frame_id!r} given twice; one file a frame")
+            seen.add(det.frame_id)
+            write_one(path, det)
+            paths.append(path)
     return paths
+
+
+# The file that marks a detection folder as being written, or left incomplete (a run interrupted,
+# killed, or stopped by a failed write): `mvfan evaluate --pred-dir` refuses such a folder.
+INCOMPLETE = "INCOMPLETE"
+
+
+@contextmanager
+def writing_detection_folder(out: Path, written: Callable[[], int], expected: Optional[int] = None) -> Iterator[None]:
+    """Mark ``out`` incomplete (``out/INCOMPLETE``) while its detection files are written; unmark it when done.
+
+    A run that is interrupted, fails or is killed leaves the marker, so that its folder, which holds
+    only the frames written so far, cannot be scored as if it were complete.
+    ``written()`` counts the files written so far, ``expected`` is the total (None: unknown).
+    """
+    marker = Path(out) / INCOMPLETE
+    marked_before = marker.is_file()  # an earlier run's files may still be there, incomplete
+    write_output(marker, f"mvfan is writing the detection files of this folder (process {os.getpid()}, started "
+                 f"{time.strftime('%Y-%m-%d %H:%M:%S')}); they are complete once this file is gone\n", "the marker")
+    try:
+        yield
+    except BaseException as err:
+        if written() == 0 and not marked_before:  # nothing written: the folder is left as it was
+            _remove_quietly(marker)
+            raise
+        of = f" of {expected}" if expected is not None else ""
+        cause = f"interrupted by {err.name}" if isinstance(err, Interrupted) else "stopped by an error"
+        try:  # best effort: on a full disk the first marker stays, which says as much
+            write_atomic(marker, f"incomplete: {cause} after {written()}{of} detection files\n")
+        except OSError:
+            pass
+        if isinstance(err, Interrupted):
+            err.note(f"{out} holds the {written()}{of} detection files written so far and is marked incomplete "
+                     f"({marker}), which `mvfan evaluate` refuses")
+        raise
+    try:
+        marker.unlink()
+    except OSError as err:
+        raise MvfanError(f"cannot remove {marker} (the folder's files are complete): {err.strerror or err}") from None
+
+
+def _remove_quietly(path: Path) -> None:
+    try:
+        path.unlink(missing_ok=True)
+    except OSError:
+        pass
+
+
+def check_complete(directory: PathLike) -> None:
+    """Refuse a detection folder marked incomplete by :func:`writing_detection_folder` (MvfanError naming it)."""
+    marker = Path(directory) / INCOMPLETE
+    if marker.is_file():
+        try:
+            why = marker.read_text(encoding="utf-8", errors="replace").strip().splitlines()[0][:200]
+        except (OSError, IndexError):
+            why = "no reason recorded"
+        raise MvfanError(f"{directory}: the detection files are incomplete ({marker}: {why}); scoring them would evaluate only "
+                         "the frames written so far: write the folder again (`mvfan predict ... --overwrite`)")
 
 
 def _frame_paths(directory: PathLike, frame_ids: Optional[Sequence[str]], suffix: str, what: str) -> Dict[str, Path]:

@@ -45,8 +45,11 @@ class ProtocolResult:
         return {"protocol": self.protocol, **self.metrics}
 
     def write_json(self, path: PathLike) -> None:
+        """Write the figures as JSON, atomically: a failed or interrupted write leaves an older file as it was."""
+        from mvfan.sim.files import write_atomic
+
         try:
-            Path(path).write_text(json.dumps(self.to_json(), indent=2) + "\n", encoding="utf-8")
+            write_atomic(Path(path), json.dumps(self.to_json(), indent=2) + "\n")
         except OSError as exc:
             raise MvfanError(f"cannot write {path}: {exc.strerror or exc}") from exc
 

@@ -11,7 +11,7 @@ from mvfan.errors import MvfanError, PathLike
 from mvfan.eval.astyx import astyx_eval_boxes, evaluate_astyx
 from mvfan.eval.astyx_rpfa import PROTOCOL_NAME as ASTYX_RPFA, evaluate_astyx_rpfa, rpfa_eval_boxes
 from mvfan.eval.boxes import EvalBoxes
-from mvfan.eval.detection_files import astyx_detection_records, read_astyx_dir, read_kitti_dir, vod_detection_records
+from mvfan.eval.detection_files import astyx_detection_records, check_complete, read_astyx_dir, read_kitti_dir, vod_detection_records
 from mvfan.eval.protocol import ProtocolResult
 from mvfan.eval.protocol_names import resolve_protocol
 from mvfan.eval.vod import PROTOCOL_DEVKIT_1_0_3, evaluate_vod
@@ -79,6 +79,7 @@ def evaluate_prediction_dir(dataset: str, data_root: PathLike, pred_dir: PathLik
     """
     warn = warn or (lambda text: print(f"mvfan evaluate: {text}", file=sys.stderr))
     protocol = resolve_protocol(dataset, protocol)
+    check_complete(pred_dir)  # a folder an interrupted or failed run left half written
     ds = VodDataset(data_root, split) if dataset == "vod" else AstyxDataset(data_root, split)
     read = read_kitti_dir if dataset == "vod" else read_astyx_dir
     predictions = read(pred_dir, require_score=True)

@@ -119,6 +119,10 @@ def _prepare(out: Path, overwrite: bool) -> None:
     if out.is_dir() and any(out.iterdir()) and not overwrite:
         raise MvfanError(f"--out {out}: folder exists and is not empty (pass overwrite=True / --overwrite to write into it)")
     out.mkdir(parents=True, exist_ok=True)
+    # The split lists and the manifest are written last: until then (an interrupted or failed run) no
+    # loader takes the folder for a dataset. Those of an older dataset being overwritten go first.
+    for name in ("ImageSets/train.txt", "ImageSets/val.txt", "simulation.json", "dataset.json"):
+        (out / name).unlink(missing_ok=True)
 
 
 def write_dataset(fmt: str, out_dir: PathLike, frames: int, scans: int = 1, seed: int = 0, progress: bool = True,
@@ -129,8 +133,10 @@ def write_dataset(fmt: str, out_dir: PathLike, frames: int, scans: int = 1, seed
     Astyx: ``{radar_6455,groundtruth_obj3d,calibration}/NNNNNN.*``, ``dataset.json`` and
     ``ImageSets/{train,val}.txt``. The last ``val_fraction`` of the frames form the val list.
     Both get ``simulation.json`` (the parameters and this summary). Frame files are written
-    atomically. Raises MvfanError for a bad format/scan count or a non-empty ``out_dir``
-    (unless ``overwrite``; files of the same names are then replaced, others left alone).
+    atomically, the split lists and manifests last: an interrupted run leaves frames without split
+    lists, which no loader reads. Raises MvfanError for a bad format/scan count or a non-empty
+    ``out_dir`` (unless ``overwrite``; files of the same names are then replaced, the old split lists
+    and manifests removed first, others left alone).
     """
     profile_for(fmt, scans)
     if frames < 1:

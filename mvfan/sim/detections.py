@@ -25,7 +25,8 @@ from mvfan.data.dataset import labels_for
 from mvfan.data.kitti_format import VodCalibration
 from mvfan.data.vod import VOD_DETECTION_CLASSES, VodDataset, vod_objects_to_radar
 from mvfan.errors import MvfanError, PathLike
-from mvfan.eval.detection_files import make_detection_folder, write_astyx_detection_file, write_vod_detection_file
+from mvfan.eval.detection_files import (make_detection_folder, write_astyx_detection_file, write_vod_detection_file,
+                                        writing_detection_folder)
 from mvfan.ops.iou import boxes3d_iou_pairwise
 from mvfan.sim.dataset import detection_range_m, in_detection_view
 from mvfan.sim.profiles import ASTYX_SENSOR, VOD_SENSOR
@@ -108,16 +109,19 @@ def write_perturbed_detections(
     classes, truths = _load_split(fmt, data_root, split)
     out = _prepare(Path(out_dir), overwrite)
     ground = _ground_plane(fmt, truths)
-    kept = missed = false_pos = total = 0
-    for truth in tqdm(truths, desc=f"detections {fmt}", unit="frame", disable=not progress):
-        rng = np.random.default_rng([seed, zlib.crc32(truth.frame_id.encode("utf-8"))])
-        det, n_kept, n_fp = _perturb(fmt, truth, classes, noise, ground, rng)
-        if fmt == "vod":
-            write_vod_detection_file(out / f"{truth.frame_id}.txt", det, truth.calib)
-        else:
-            write_astyx_detection_file(out / f"{truth.frame_id}.json", det)
-        kept, false_pos, total = kept + n_kept, false_pos + n_fp, total + len(det)
-        missed += int((truth.labels >= 0).sum()) - n_kept
+    kept = missed = false_pos = total = written = 0
+    # out/INCOMPLETE marks the folder until its last file is written (evaluate refuses it meanwhile).
+    with writing_detection_folder(out, lambda: written, len(truths)):
+        for truth in tqdm(truths, desc=f"detections {fmt}", unit="frame", disable=not progress):
+            rng = np.random.default_rng([seed, zlib.crc32(truth.frame_id.encode("utf-8"))])
+            det, n_kept, n_fp = _perturb(fmt, truth, classes, noise, ground, rng)
+            if fmt == "vod":
+                write_vod_detection_file(out / f"{truth.frame_id}.txt", det, truth.calib)
+            else:
+                write_astyx_detection_file(out / f"{truth.frame_id}.json", det)
+            written += 1
+            kept, false_pos, total = kept + n_kept, false_pos + n_fp, total + len(det)
+            missed += int((truth.labels >= 0).sum()) - n_kept
     return PerturbedDetectionsSummary(fmt, split, seed, len(truths), total, kept, missed, false_pos, str(out))
 
 

@@ -19,6 +19,7 @@ so no display is needed, the global backend is left alone and no figure outlives
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 from typing import List, Optional, Sequence, Tuple, Union
 
@@ -31,6 +32,8 @@ from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
+from mvfan.errors import MvfanError
+from mvfan.sim.files import write_output
 from mvfan.structures import Boxes3D, Detections, Frame
 
 ArrayLike = Union[torch.Tensor, np.ndarray, Sequence]
@@ -288,10 +291,16 @@ def render_bev(
         handles += _draw_predictions(ax, pred, scores, pred_cls, classes, float(score_threshold))
         _finish_axes(ax, extent, title, handles)
         out = Path(path)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(out, format="png", dpi=dpi)
+        png = io.BytesIO()
+        fig.savefig(png, format="png", dpi=dpi)
     finally:
         fig.clear()
+    # Written whole or not at all: an interrupted or failed write leaves no truncated PNG.
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise MvfanError(f"cannot create the figure folder {out.parent}: {err.strerror or err}") from None
+    write_output(out, png.getvalue(), "figure")
     return out
 
 
