@@ -6,7 +6,7 @@ Trains the tiny MVFAN of tests/engine_helpers.py (TINY) on a simulated VoD split
 validation frames, 4 steps an epoch, a checkpoint every 2 steps, validation after every epoch).
 The reference run is uninterrupted. Then each launch of the same run is killed, either from outside
 after a random delay (wherever it is: start-up, a step, a checkpoint write, a validation) or by the
-test hook ``MVFAN_TEST_KILL_AT=step|checkpoint|validation:N`` (mvfan/engine/runtime.py ``kill_point``),
+test hook ``MVFAN_TEST_KILL_AT=step|checkpoint|validation:N`` (mvfan/reliability.py ``kill_point``),
 which SIGKILLs the process in the middle of its N-th step, checkpoint write (half a temporary file on
 disk) or validation (predictions made, not scored). After every kill both checkpoints are loaded and
 checked; the next launch is ``--resume`` (or the original command when no ``last.pt`` was written
