@@ -36,10 +36,10 @@ def test_cosine_logits_are_bounded_by_the_temperature_and_train_it():
     # The temperature is clamped to its bounds whatever the parameter holds, and takes a gradient inside them.
     with torch.no_grad():
         logits.log_temperature.fill_(10.0)
-    assert float(logits.temperature()) == pytest.approx(TAU_MAX)
+    assert float(logits.temperature().detach()) == pytest.approx(TAU_MAX)
     with torch.no_grad():
         logits.log_temperature.fill_(-10.0)
-    assert float(logits.temperature()) == pytest.approx(TAU_MIN)
+    assert float(logits.temperature().detach()) == pytest.approx(TAU_MIN)
     with torch.no_grad():
         logits.log_temperature.fill_(math.log(2.0))
     v = torch.randn(40, 3)

@@ -22,7 +22,7 @@ SHIPPED = shipped_configs()
 
 def test_every_shipped_config_has_a_fixture_and_every_fixture_a_config():
     assert sorted(p.stem for p in FIXTURES.glob("*.yaml")) == sorted(SHIPPED)
-    assert set(builtin_config_names()) < set(SHIPPED) and len(SHIPPED) == len(builtin_config_names()) + 9
+    assert set(builtin_config_names()) < set(SHIPPED) and len(SHIPPED) == len(builtin_config_names()) + 15
 
 
 @pytest.mark.parametrize("name", sorted(SHIPPED))

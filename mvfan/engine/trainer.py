@@ -40,6 +40,7 @@ from mvfan.config import Config, config_to_dict, dump_config
 from mvfan.data.build import build_checked_dataset, build_dataset
 from mvfan.data.statistics import feature_statistics
 from mvfan.data.collate import collate
+from mvfan.data.dataset import collect_split_problems
 from mvfan.data.gt_sampling import GtSampling
 from mvfan.engine import checkpoint as ckpt
 from mvfan.engine.diagnostics import AttentionProbe, ParameterSnapshot, attention_modules, part_grad_norms
@@ -202,8 +203,10 @@ class Trainer:
         n = min(self.cfg.train.diagnostics_frames, len(self.train_ds))
         if n == 0 or not attention_modules(self.model):
             return None
-        ds = build_dataset(self.cfg, self.cfg.data.train_split, train=False, root=root)
-        ds.frame_ids = tuple(self.train_ds.frame_ids[:n])
+        # The split was checked already (its problems reported, or skipped): record them again instead of raising.
+        with collect_split_problems():
+            ds = build_dataset(self.cfg, self.cfg.data.train_split, train=False, root=root)
+        ds.frame_ids = tuple(self.train_ds.frame_ids[:n])  # frames the check kept
         return AttentionProbe(collate([ds[i] for i in range(n)]), self.precision, self.device)
 
     # ------------------------------------------------------------------ precision and kernels
