@@ -10,7 +10,8 @@ TORCH_PIN ?= torch==2.13.0
 AVX2_ENV := ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2 MKL_ENABLE_INSTRUCTIONS=AVX2
 # The tests whose results depend on those kernels' float rounding: models and ops.
 KERNEL_TESTS := tests/test_model.py tests/test_model_configs.py tests/test_model_head.py tests/test_model_views.py \
-	tests/test_ops_conv.py tests/test_ops_iou.py tests/test_ops_points.py tests/test_fast_inference.py tests/test_kernels.py
+	tests/test_ops_conv.py tests/test_ops_iou.py tests/test_ops_points.py tests/test_fast_inference.py tests/test_kernels.py \
+	tests/test_attention_options.py
 
 .PHONY: demo test test-avx2 venv clean
 
