@@ -1,10 +1,11 @@
-"""The engine's subcommands: train, predict, evaluate --checkpoint, visualize and demo (see cli.py)."""
+"""The engine's subcommands: train, predict, evaluate, visualize, demo and export (see cli.py)."""
 
 from __future__ import annotations
 
 import argparse
 import sys
 from pathlib import Path
+from typing import Optional
 
 from mvfan.errors import MvfanError
 
@@ -169,14 +170,77 @@ def run_predict(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_evaluate_checkpoint_options(p: argparse.ArgumentParser) -> None:
+def add_evaluate(sub: argparse._SubParsersAction) -> None:
+    from mvfan.eval.protocol_names import PROTOCOLS
+
+    p = sub.add_parser(
+        "evaluate",
+        help="score a checkpoint or detection files with the official VoD or Astyx protocol",
+        description="Score a folder of detection files (one per frame, docs/detection_files.md), or a checkpoint run on the "
+        "split, against the split's ground truth with the official protocol (docs/evaluation.md): VoD prints 3D AP, BEV "
+        "AP and AOS per class and their mean for the entire annotated area and the driving corridor; Astyx prints Car 3D "
+        "and BEV AP for easy, moderate and hard. AP|R11 first, AP|R40 in brackets, percentages.",
+    )
+    p.add_argument("--dataset", choices=("vod", "astyx"), help="with --pred-dir: the protocol (required); with --checkpoint: taken from it")
+    p.add_argument("--data-root", help="dataset root holding the split list and the ground truth (with --checkpoint: default its data.root)")
+    p.add_argument("--split", default="val", help="split whose ground truth is used (default val)")
+    p.add_argument("--pred-dir", help="folder of detection files: VoD <id>.txt (KITTI, camera frame), Astyx <id>.json")
+    p.add_argument("--json", dest="json_file", metavar="FILE", help="also write the full results as JSON (layout in docs/evaluation.md)")
+    p.add_argument("--protocol", choices=[n for names in PROTOCOLS.values() for n in names],
+                   help="the definition to score with (default: vod for VoD, astyx for Astyx): vod = the VoD devkit as "
+                   "maintained (its main branch, OpenPCDet's evaluator); vod-devkit-1.0.3 = the vod-tudelft 1.0.3 "
+                   "package, with its +0.01 rad / +0.01 px detection offsets; astyx = Car IoU 0.5 on the correct boxes; "
+                   "astyx-rpfa = the RPFA-Net pipeline behind the published Astyx numbers, geometry errors included")
+    p.add_argument("--vod-devkit-1.0.3", dest="vod_devkit_1_0_3", action="store_true",
+                   help="VoD: same as --protocol vod-devkit-1.0.3 (compare with numbers made with that package)")
+    p.add_argument("--openpcdet-compat", action="store_true",
+                   help="Astyx: same as --protocol astyx-rpfa (compare with the published Astyx numbers)")
     p.add_argument("--checkpoint", help="score a checkpoint instead: run it on the split and evaluate in memory (no --pred-dir)")
     _runtime_options(p)
+    p.set_defaults(run=run_evaluate)
 
 
-def evaluate_checkpoint(args: argparse.Namespace):
+def evaluate_protocol(args: argparse.Namespace) -> Optional[str]:
+    """The protocol the options ask for (None: the dataset's default); --protocol and its shortcuts must agree."""
+    asked = {name for name, flag in (("vod-devkit-1.0.3", args.vod_devkit_1_0_3), ("astyx-rpfa", args.openpcdet_compat)) if flag}
+    if args.protocol:
+        asked.add(args.protocol)
+    if len(asked) > 1:
+        raise MvfanError(f"conflicting protocols: {', '.join(sorted(asked))}; give one")
+    return asked.pop() if asked else None
+
+
+def run_evaluate(args: argparse.Namespace) -> int:
+    from mvfan.reliability import Interrupted
+
+    try:
+        return _evaluate(args)
+    except Interrupted as err:
+        raise err.note(f"nothing was written{f' ({args.json_file} is as it was)' if args.json_file else ''}")
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from mvfan.eval.report import format_result
+    from mvfan.eval.run import evaluate_prediction_dir
+
+    if bool(args.pred_dir) == bool(args.checkpoint):
+        raise MvfanError("give exactly one of --pred-dir DIR (detection files) and --checkpoint CKPT")
+    if args.checkpoint:
+        result = _evaluate_checkpoint(args)
+    else:
+        for flag, value in (("--dataset", args.dataset), ("--data-root", args.data_root)):
+            if not value:
+                raise MvfanError(f"--pred-dir needs {flag}")
+        result = evaluate_prediction_dir(args.dataset, args.data_root, args.pred_dir, split=args.split,
+                                         protocol=evaluate_protocol(args))
+    print(format_result(result))
+    if args.json_file:
+        result.write_json(args.json_file)
+    return 0
+
+
+def _evaluate_checkpoint(args: argparse.Namespace):
     """The ProtocolResult of a checkpoint on a split (what `mvfan evaluate --checkpoint` prints)."""
-    from mvfan.cli import evaluate_protocol
     from mvfan.engine.inference import predict_dataset
     from mvfan.eval.protocol_names import resolve_protocol
     from mvfan.eval.run import evaluate_detections
@@ -284,4 +348,4 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_export(sub)
 
 
-__all__ = ["add_evaluate_checkpoint_options", "evaluate_checkpoint", "register"]
+__all__ = ["add_evaluate", "register"]
