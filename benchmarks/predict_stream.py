@@ -77,7 +77,7 @@ def prepare(work: Path, frames: int, config: str) -> Path:
     from mvfan.engine.checkpoint import save_checkpoint
     from mvfan.model import build_model
     from mvfan.sim import write_dataset
-    from mvfan.sim.files import write_split_lists
+    from mvfan.sim.dataset import write_split_lists
 
     data = work / "data"
     if not (data / "ImageSets" / "all.txt").is_file():

@@ -156,7 +156,7 @@ def write_fault(path: Path) -> None:
     """Raise the OSError a failing disk would, when ``MVFAN_TEST_FAIL_WRITE`` asks for it (see the module docstring).
 
     Called by every writer of mvfan's outputs just before it writes ``path``: the atomic writer
-    (mvfan.sim.files.write_atomic), checkpoints, metrics.jsonl, TensorBoard's folder. The N-th
+    (mvfan.io.write_atomic), checkpoints, metrics.jsonl, TensorBoard's folder. The N-th
     call for a matching name raises; the others, and every call without the variable, do nothing.
     """
     spec = os.environ.get(FAIL_ENV)

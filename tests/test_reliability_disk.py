@@ -242,7 +242,7 @@ def test_prediction_figure_and_results_writes_that_fail_keep_what_was_there(chec
 
 def test_the_failing_write_hook_is_inert_unless_set_and_refuses_a_bad_value(monkeypatch, tmp_path):
     from mvfan.errors import MvfanError
-    from mvfan.sim.files import write_atomic
+    from mvfan.io import write_atomic
 
     monkeypatch.delenv(FAIL_ENV, raising=False)
     write_atomic(tmp_path / "a.txt", "x")

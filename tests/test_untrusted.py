@@ -255,7 +255,7 @@ def test_atomic_writes_never_follow_a_planted_temp_symlink(tmp_path):
     """A `<file>.tmp` symlink planted in an output folder must not redirect the write outside it."""
     import os
 
-    from mvfan.sim.files import write_atomic
+    from mvfan.io import write_atomic
 
     out, victim = tmp_path / "out", tmp_path / "victim.txt"
     out.mkdir()

@@ -23,8 +23,8 @@ from typing import List, Optional
 
 from mvfan.config import load_config
 from mvfan.errors import MvfanError
+from mvfan.io import write_output
 from mvfan.reliability import Interrupted
-from mvfan.sim.files import write_output
 
 __all__ = ["DemoOptions", "run_demo"]
 

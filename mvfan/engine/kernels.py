@@ -43,11 +43,11 @@ from torch import Tensor, nn
 from mvfan.engine.machine import ISA_ENV, describe
 from mvfan.engine.precision import autocast
 from mvfan.errors import MvfanError
+from mvfan.io import write_atomic
 from mvfan.model.anchor_head import AnchorHead
 from mvfan.ops.conv import MIN_CHANNELS_LAST_CPU, WEIGHT_GRADS, Conv2d, ConvTranspose2d
 from mvfan.ops.pillar_conv import PillarCanvas
 from mvfan.ops.pillarize import Pillars, canvas_axes, pillarize
-from mvfan.sim.files import write_atomic
 
 __all__ = ["KERNEL_SETTINGS", "PARTS", "KernelPlan", "PartPlan", "apply_plan", "cache_path", "choose_plan"]
 

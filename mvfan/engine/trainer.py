@@ -38,16 +38,16 @@ from tqdm import tqdm
 
 from mvfan.config import Config, config_to_dict, dump_config
 from mvfan.data.build import build_checked_dataset, build_dataset
-from mvfan.data.statistics import feature_statistics
 from mvfan.data.collate import collate
 from mvfan.data.dataset import collect_split_problems
 from mvfan.data.gt_sampling import GtSampling
+from mvfan.data.statistics import feature_statistics
 from mvfan.engine import checkpoint as ckpt
 from mvfan.engine.diagnostics import AttentionProbe, ParameterSnapshot, attention_modules, part_grad_norms
 from mvfan.engine.distributed import DistContext, all_gather_objects, mean_over_ranks, setup, teardown
 from mvfan.engine.inference import predict_dataset
-from mvfan.engine.logging import MetricsLogger
 from mvfan.engine.kernels import KernelPlan, apply_plan, choose_plan
+from mvfan.engine.logging import MetricsLogger
 from mvfan.engine.machine import describe
 from mvfan.engine.precision import autocast, check_precision, make_grad_scaler, resolve_precision
 from mvfan.engine.runtime import NonFiniteSteps, StopFlag, deterministic_on_cpu, init_loader_worker, kill_point, snapshot_batchnorm
@@ -55,10 +55,10 @@ from mvfan.engine.sampler import TrainBatchSampler, steps_per_epoch
 from mvfan.errors import MvfanError
 from mvfan.eval.protocol import HEADLINE_METRIC, ProtocolResult, metric_at
 from mvfan.eval.run import evaluate_detections
+from mvfan.io import write_output
 from mvfan.model import build_model
 from mvfan.model.norm import recompute_batchnorm_stats
 from mvfan.reliability import Interrupted
-from mvfan.sim.files import write_output
 
 __all__ = ["NonFiniteStepsError", "RunOptions", "TrainSummary", "Trainer", "train"]
 

@@ -36,8 +36,8 @@ from mvfan.data.astyx import ASTYX_CLASSES, AstyxObject, json_number, parse_asty
 from mvfan.data.dataset import is_frame_id
 from mvfan.data.kitti_format import DONTCARE, KittiObject, VodCalibration, parse_label_line, radar_to_camera_boxes, read_text
 from mvfan.errors import DataFormatError, MvfanError, PathLike
+from mvfan.io import write_atomic, write_output
 from mvfan.reliability import Interrupted
-from mvfan.sim.files import write_atomic, write_output
 from mvfan.structures import Detections
 
 __all__ = [

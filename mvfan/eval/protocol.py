@@ -12,6 +12,7 @@ import numpy as np
 from mvfan.errors import MvfanError, PathLike
 from mvfan.eval.boxes import EvalBoxes
 from mvfan.eval.kitti_ap import MatchInput
+from mvfan.io import write_atomic
 
 
 def match_input(gt: EvalBoxes, dt: EvalBoxes, overlaps: np.ndarray, gt_flags: np.ndarray, dt_flags: np.ndarray,
@@ -46,8 +47,6 @@ class ProtocolResult:
 
     def write_json(self, path: PathLike) -> None:
         """Write the figures as JSON, atomically: a failed or interrupted write leaves an older file as it was."""
-        from mvfan.sim.files import write_atomic
-
         try:
             write_atomic(Path(path), json.dumps(self.to_json(), indent=2) + "\n")
         except OSError as exc:

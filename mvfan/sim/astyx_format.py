@@ -16,7 +16,7 @@ from typing import Dict, List
 import numpy as np
 
 from mvfan.data.astyx import quaternion_to_yaw
-from mvfan.sim.files import write_atomic
+from mvfan.io import write_atomic
 from mvfan.sim.sensor import Detections
 
 ASTYX_HEADER = "Astyx Version_01_00"

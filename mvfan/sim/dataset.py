@@ -18,13 +18,20 @@ from mvfan.config import load_config
 from mvfan.data.transforms import points_in_range
 from mvfan.data.vod import VOD_REFERENCE_CALIB, camera_view_mask
 from mvfan.errors import MvfanError, PathLike
+from mvfan.io import write_atomic
 from mvfan.sim import astyx_format, vod_format
-from mvfan.sim.files import write_atomic, write_split_lists
 from mvfan.sim.frame import SimFrame, profile_for, simulate_frame
 from mvfan.sim.profiles import ASTYX_SENSOR
 from mvfan.sim.world import points_in_boxes
 
 MOVING_THRESHOLD_MS = 0.5
+
+
+def write_split_lists(folder: Path, splits: Dict[str, list]) -> None:
+    """``ImageSets/<name>.txt``: one frame id a line."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for name, ids in splits.items():
+        write_atomic(folder / f"{name}.txt", "".join(f"{i}\n" for i in ids))
 
 
 @dataclass

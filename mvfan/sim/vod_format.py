@@ -15,9 +15,9 @@ import torch
 from mvfan.data.kitti_format import (KittiObject, camera_box_corners, camera_to_radar_boxes, format_vod_calib,
                                      objects_to_arrays, parse_kitti_labels, radar_to_camera_boxes)
 from mvfan.data.vod import VOD_FEATURES, VOD_REFERENCE_CALIB
-from mvfan.sim.files import write_atomic
-from mvfan.structures import wrap_angle
+from mvfan.io import write_atomic
 from mvfan.sim.sensor import Detections
+from mvfan.structures import wrap_angle
 
 VOD_LABEL_RANGE_M = 50.0
 VOD_CAMERA_FOV_DEG = (32.0, 22.0)  # horizontal, vertical half angles of the annotated view

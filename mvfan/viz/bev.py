@@ -33,7 +33,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
 from mvfan.errors import MvfanError
-from mvfan.sim.files import write_output
+from mvfan.io import write_output
 from mvfan.structures import Boxes3D, Detections, Frame
 
 ArrayLike = Union[torch.Tensor, np.ndarray, Sequence]

@@ -1,4 +1,4 @@
-"""Crash-safe file writing: a reader never sees a half-written frame file."""
+"""Crash-safe file writing: a reader never sees a half-written file (frames, detections, results, caches)."""
 
 from __future__ import annotations
 
@@ -8,6 +8,8 @@ from typing import Union
 
 from mvfan.errors import MvfanError
 from mvfan.reliability import kill_point, write_fault
+
+__all__ = ["write_atomic", "write_output"]
 
 
 def write_atomic(path: Path, data: Union[str, bytes]) -> None:
@@ -50,10 +52,3 @@ def write_output(path: Path, data: Union[str, bytes], what: str) -> None:
         write_atomic(Path(path), data)
     except OSError as err:
         raise MvfanError(f"cannot write {what} {path}: {err.strerror or err}") from None
-
-
-def write_split_lists(folder: Path, splits: dict) -> None:
-    """``ImageSets/<name>.txt``: one frame id a line."""
-    folder.mkdir(parents=True, exist_ok=True)
-    for name, ids in splits.items():
-        write_atomic(folder / f"{name}.txt", "".join(f"{i}\n" for i in ids))
