@@ -39,12 +39,12 @@ from mvfan.data.build import build_dataset
 from mvfan.data.collate import collate
 from mvfan.engine.checkpoint import load_model
 from mvfan.engine.diagnostics import attention_statistics, recording
+from mvfan.engine.fast_inference import optimize_for_inference
 from mvfan.engine.precision import autocast
 from mvfan.errors import MvfanError
 from mvfan.eval.protocol import HEADLINE_METRIC, metric_at
 from mvfan.eval.run import evaluate_detections
 from mvfan.model.detector import foreground_mask
-from mvfan.model.optimize import optimize_for_inference
 from mvfan.ops.iou import bev_iou, boxes3d_iou, boxes3d_iou_pairwise
 from mvfan.structures import PointBatch
 

@@ -28,7 +28,7 @@ every anchor above a zero threshold, bounds that cost).
 5k, 10k; drawn from the Astyx frames' in-range points with 5 cm jitter), to check that the
 N x N maps of the Positional Map and the Radar Assisted Blocks stay bounded.
 
-By default the optimised inference path runs (:func:`mvfan.model.optimize.optimize_for_inference`,
+By default the optimised inference path runs (:func:`mvfan.engine.fast_inference.optimize_for_inference`,
 what ``mvfan predict`` and ``mvfan evaluate`` use); ``--reference`` times the plain model.
 """
 
@@ -156,7 +156,7 @@ class _Worker:
         from mvfan.config import load_config
         from mvfan.data.build import build_dataset
         from mvfan.model import build_model
-        from mvfan.model.optimize import optimize_for_inference
+        from mvfan.engine.fast_inference import optimize_for_inference
 
         if job["retain_memory"]:
             from mvfan.engine.memory import retain_freed_memory

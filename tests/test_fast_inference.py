@@ -16,9 +16,9 @@ from torch import nn
 from mvfan.config import load_config
 from mvfan.data.build import build_dataset
 from mvfan.data.collate import collate
+from mvfan.engine.fast_inference import InferenceModel, fold_batchnorm, optimize_for_inference
 from mvfan.model import build_model
 from mvfan.model.multiview import MultiScaleResNet
-from mvfan.model.optimize import InferenceModel, fold_batchnorm, optimize_for_inference
 from mvfan.ops.pillarize import pillarize, scatter_to_canvas
 from mvfan.sim import write_dataset
 from mvfan.structures import GridSpec

@@ -12,12 +12,12 @@ from mvfan.data.collate import collate
 from mvfan.data.dataset import RadarDataset
 from mvfan.data.vod import VodDataset
 from mvfan.engine.distributed import DistContext, all_gather_objects
+from mvfan.engine.fast_inference import optimize_for_inference
 from mvfan.engine.kernels import KernelPlan
 from mvfan.engine.precision import autocast
 from mvfan.engine.runtime import init_loader_worker, kill_point
 from mvfan.errors import PathLike
 from mvfan.eval.detection_files import write_astyx_detections, write_vod_detections
-from mvfan.model.optimize import optimize_for_inference
 from mvfan.structures import Batch, Detections
 
 __all__ = ["iter_predictions", "predict_batch", "predict_dataset", "write_detection_files"]
@@ -77,7 +77,7 @@ def predict_dataset(model: torch.nn.Module, dataset: RadarDataset, *, batch_size
     """Detections of every frame of ``dataset``, in its order (empty frames give empty Detections).
 
     With ``optimize`` (the default) an inference copy of the model runs
-    (:func:`mvfan.model.optimize.optimize_for_inference`: equal outputs within rounding, faster),
+    (:func:`mvfan.engine.fast_inference.optimize_for_inference`: equal outputs within rounding, faster),
     its 2D networks in the layout ``kernels`` gives (a setting, or a training run's plan).
 
     With several ranks each runs its share (frames ``rank::world_size``) and every rank gets the
