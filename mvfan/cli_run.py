@@ -171,7 +171,7 @@ def run_predict(args: argparse.Namespace) -> int:
 
 
 def add_evaluate(sub: argparse._SubParsersAction) -> None:
-    from mvfan.eval.protocol_names import PROTOCOLS
+    from mvfan.protocol_names import PROTOCOLS
 
     p = sub.add_parser(
         "evaluate",
@@ -242,7 +242,7 @@ def _evaluate(args: argparse.Namespace) -> int:
 def _evaluate_checkpoint(args: argparse.Namespace):
     """The ProtocolResult of a checkpoint on a split (what `mvfan evaluate --checkpoint` prints)."""
     from mvfan.engine.inference import predict_dataset
-    from mvfan.eval.protocol_names import resolve_protocol
+    from mvfan.protocol_names import resolve_protocol
     from mvfan.eval.run import evaluate_detections
 
     protocol = evaluate_protocol(args)

@@ -20,7 +20,7 @@ import yaml
 from mvfan.config_engine import FieldError, apply_override, parse_angle, read_yaml, section_keys, to_dataclass, to_plain
 from mvfan.config_files import CONFIG_DIR, ConfigSource, builtin_config_names, commented_dump, read_config_source, resolve_config_path
 from mvfan.errors import ConfigError, MvfanError, PathLike
-from mvfan.eval.protocol_names import resolve_protocol
+from mvfan.protocol_names import resolve_protocol
 from mvfan.structures import GridSpec
 
 __all__ = [

@@ -13,8 +13,8 @@ from mvfan.eval.astyx_rpfa import PROTOCOL_NAME as ASTYX_RPFA, evaluate_astyx_rp
 from mvfan.eval.boxes import EvalBoxes
 from mvfan.eval.detection_files import astyx_detection_records, check_complete, read_astyx_dir, read_kitti_dir, vod_detection_records
 from mvfan.eval.protocol import ProtocolResult
-from mvfan.eval.protocol_names import resolve_protocol
 from mvfan.eval.vod import PROTOCOL_DEVKIT_1_0_3, evaluate_vod
+from mvfan.protocol_names import resolve_protocol
 from mvfan.structures import Detections
 
 __all__ = ["astyx_ground_truth", "evaluate_detections", "evaluate_prediction_dir", "load_ground_truth", "vod_ground_truth"]

@@ -1,7 +1,7 @@
 """The evaluation protocols of each dataset, by name (docs/evaluation.md).
 
-Kept free of numpy and torch: the command line builds its options and the config checks its
-``train.eval_protocol`` from here without loading the evaluators.
+In the config layer (imports nothing but errors.py; no numpy, no torch): the command line builds its
+options and the config checks its ``train.eval_protocol`` from here without loading the evaluators.
 """
 
 from __future__ import annotations
