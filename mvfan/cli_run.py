@@ -269,6 +269,8 @@ def add_visualize(sub: argparse._SubParsersAction) -> None:
 
 
 def run_visualize(args: argparse.Namespace) -> int:
+    from mvfan.data.collate import collate
+    from mvfan.engine.inference import predict_batch
     from mvfan.reliability import Interrupted
     from mvfan.viz.figures import pick_frames, render_figures
 
@@ -276,9 +278,14 @@ def run_visualize(args: argparse.Namespace) -> int:
         raise MvfanError("give --checkpoint CKPT")
     model, cfg, dataset, device, precision = _load(args)
     indices = pick_frames(dataset, args.frames, args.num_frames)
+
+    def predicted():  # one frame at a time, as each figure is drawn: the model itself, a batch of one
+        for i in indices:
+            frame = dataset[i]
+            yield frame, predict_batch(model, collate([frame]), device, precision)[0]
+
     try:
-        paths = render_figures(model, cfg, dataset, indices, Path(args.out), device=device, precision=precision,
-                               score_threshold=args.score_threshold)
+        paths = render_figures(cfg, predicted(), Path(args.out), score_threshold=args.score_threshold)
     except Interrupted as err:  # each figure is written whole or not at all
         drawn = [dataset.frame_ids[i] for i in indices if (Path(args.out) / f"{dataset.frame_ids[i]}.png").is_file()]
         raise err.note(f"{args.out} holds the figures drawn so far, each complete ({len(drawn)} of {len(indices)} asked for)")

@@ -17,7 +17,6 @@ from pathlib import Path
 from typing import List
 
 import pytest
-import torch
 import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -205,12 +204,10 @@ def test_figures_refuse_path_like_frame_ids(tmp_path, vod_root):
     cfg = load_config("vod_pointpillars")
     out = tmp_path / "sandbox" / "figures"
     evil = dataclasses.replace(frame, frame_id="../../escaped")
-    dets = {evil.frame_id: Detections.empty(evil.frame_id, VOD_DETECTION_CLASSES)}
     with pytest.raises(MvfanError, match="figures: frame id '../../escaped' cannot be a file name"):
-        render_figures(torch.nn.Identity(), cfg, [evil], [0], out, device="cpu", precision="fp32", score_threshold=0.1, detections=dets)
+        render_figures(cfg, [(evil, Detections.empty(evil.frame_id, VOD_DETECTION_CLASSES))], out, score_threshold=0.1)
     assert files_under(tmp_path) == []
-    dets = {frame.frame_id: Detections.empty(frame.frame_id, VOD_DETECTION_CLASSES)}
-    paths = render_figures(torch.nn.Identity(), cfg, [frame], [0], out, device="cpu", precision="fp32", score_threshold=0.1, detections=dets)
+    paths = render_figures(cfg, [(frame, Detections.empty(frame.frame_id, VOD_DETECTION_CLASSES))], out, score_threshold=0.1)
     assert paths == [out / f"{frame.frame_id}.png"] and files_under(tmp_path) == paths
 
 

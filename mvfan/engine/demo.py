@@ -121,9 +121,9 @@ def run_demo(opts: DemoOptions) -> Path:
         timings["evaluate"] = time.perf_counter() - t2
 
         t3 = time.perf_counter()
-        figures = render_figures(model, cfg, val, pick_frames(val, [], opts.num_figures), out / "figures", device=device,
-                                 precision=precision, score_threshold=opts.score_threshold,
-                                 detections={d.frame_id: d for d in dets})
+        by_id = {d.frame_id: d for d in dets}
+        drawn = ((val[i], by_id[val.frame_ids[i]]) for i in pick_frames(val, [], opts.num_figures))
+        figures = render_figures(cfg, drawn, out / "figures", score_threshold=opts.score_threshold)
     except Interrupted as err:
         raise err.note(f"the training finished ({out / 'run' / 'checkpoints' / 'last.pt'}); the evaluation, detections or "
                        f"figures are not complete: `mvfan demo --out {out}` runs the demo again")

@@ -1,15 +1,13 @@
-"""Figures of a split: which frames to draw, and drawing them with a model's detections."""
+"""Figures of a split: which frames to draw, and drawing them with the detections they are handed."""
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import List, Mapping, Optional
+from typing import Iterable, List, Tuple
 
-from mvfan.data.collate import collate
-from mvfan.engine.inference import predict_batch
 from mvfan.errors import MvfanError
 from mvfan.eval.detection_files import frame_file
-from mvfan.structures import Detections
+from mvfan.structures import Detections, Frame
 from mvfan.viz.bev import render_frame
 
 __all__ = ["pick_frames", "render_figures"]
@@ -29,18 +27,15 @@ def pick_frames(dataset, wanted: List[str], count: int) -> List[int]:
     return [i for _, i in sorted(counts)[:count]]
 
 
-def render_figures(model, cfg, dataset, indices: List[int], out: Path, *, device, precision: str,
-                   score_threshold: float, detections: Optional[Mapping[str, Detections]] = None) -> List[Path]:
-    """One BEV PNG per frame with the model's detections (``detections`` by frame id when already predicted)."""
-    model.eval()
+def render_figures(cfg, frames: Iterable[Tuple[Frame, Detections]], out: Path, *, score_threshold: float) -> List[Path]:
+    """One BEV PNG per (frame, its detections), ``out/<frame_id>.png``, each written as its pair arrives.
+
+    ``frames`` may be a generator that predicts each frame when it is asked for (``mvfan visualize``):
+    an interruption then leaves the figures drawn so far, each complete.
+    """
     paths = []
-    for i in indices:
-        frame = dataset[i]
+    for frame, det in frames:
         path = frame_file(out, frame.frame_id, ".png", "figures")  # never a path outside ``out``
-        if detections is not None and frame.frame_id in detections:
-            det = detections[frame.frame_id]
-        else:
-            det = predict_batch(model, collate([frame]), device, precision)[0]
         paths.append(render_frame(path, frame, det, point_range_m=cfg.data.point_range_m,
                                   score_threshold=score_threshold,
                                   title=f"{cfg.data.dataset} frame {frame.frame_id}: ground truth and predictions (score >= {score_threshold:g})"))
