@@ -10,7 +10,8 @@ choice is made per network part and per machine:
   and the anchor head);
 * candidates on the CPU: channels_last with torch's kernels (``native``), channels_last with GEMM
   weight gradients (``gemm``, training only) and the default layout (``contiguous``); parts
-  narrower than 16 channels stay in the default layout (multiview.py says why);
+  narrower than 16 channels stay in the default layout (:func:`mvfan.ops.conv.channels_last_allowed`;
+  ops/conv.py says why);
 * ``auto`` times every candidate on the part itself, as the model runs it (its real widths, on the
   pillar canvas of a synthetic radar frame on its grid, coarsened to at most :data:`PROBE_PIXELS`
   pixels; forward and backward while training; alternating candidates, median of
@@ -45,7 +46,7 @@ from mvfan.engine.precision import autocast
 from mvfan.errors import MvfanError
 from mvfan.io import write_atomic
 from mvfan.model.anchor_head import AnchorHead
-from mvfan.ops.conv import MIN_CHANNELS_LAST_CPU, WEIGHT_GRADS, Conv2d, ConvTranspose2d
+from mvfan.ops.conv import WEIGHT_GRADS, Conv2d, ConvTranspose2d, channels_last_allowed
 from mvfan.ops.pillar_conv import PillarCanvas
 from mvfan.ops.pillarize import Pillars, canvas_axes, pillarize
 
@@ -131,11 +132,12 @@ def _part_modules(model: nn.Module) -> Dict[str, List[nn.Module]]:
     return {k: v for k, v in parts.items() if v}
 
 
-def _narrow(modules: List[nn.Module]) -> bool:
-    """A network (the head's 1x1 convs aside, which run as one GEMM) narrower than MIN_CHANNELS_LAST_CPU."""
+def _channels_last_allowed(modules: List[nn.Module], device: torch.device) -> bool:
+    """Whether a part may run channels_last on ``device``: the rule of :func:`mvfan.ops.conv.channels_last_allowed`
+    over the input and output widths of all its 2D convolutions (the head's 1x1 convs aside, which run as one GEMM)."""
     convs = [m for mod in modules if not isinstance(mod, AnchorHead)
              for m in mod.modules() if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d))]
-    return bool(convs) and min(min(c.in_channels, c.out_channels) for c in convs) < MIN_CHANNELS_LAST_CPU
+    return channels_last_allowed((w for c in convs for w in (c.in_channels, c.out_channels)), device)
 
 
 def _set_part(modules: List[nn.Module], plan: PartPlan) -> None:
@@ -160,8 +162,8 @@ def apply_plan(model: nn.Module, plan: KernelPlan) -> None:
 # --------------------------------------------------------------------------- choosing a plan
 
 
-def _candidates(narrow: bool, training: bool) -> Dict[str, PartPlan]:
-    if narrow:
+def _candidates(channels_last: bool, training: bool) -> Dict[str, PartPlan]:
+    if not channels_last:
         out = {"contiguous": PartPlan(False)}
         if training:
             out["contiguous+gemm"] = PartPlan(False, "gemm")
@@ -173,8 +175,8 @@ def _candidates(narrow: bool, training: bool) -> Dict[str, PartPlan]:
     return out
 
 
-def _fixed(setting: str, narrow: bool, device: torch.device) -> PartPlan:
-    cl = not (narrow and device.type == "cpu") and setting != "contiguous"
+def _fixed(setting: str, channels_last: bool) -> PartPlan:
+    cl = channels_last and setting != "contiguous"
     return PartPlan(cl, "gemm" if setting == "gemm" else "native")
 
 
@@ -330,14 +332,15 @@ def choose_plan(model: nn.Module, device: torch.device, precision: str, setting:
     parts = _part_modules(model)
     if setting != "auto" or device.type != "cpu":
         rule = setting if setting != "auto" else "native"
-        return KernelPlan({k: _fixed(rule, _narrow(v), device) for k, v in parts.items()}, "set" if setting != "auto" else "device")
+        return KernelPlan({k: _fixed(rule, _channels_last_allowed(v, device)) for k, v in parts.items()},
+                          "set" if setting != "auto" else "device")
     chosen: Dict[str, PartPlan] = {}
     timings: Dict[str, Dict[str, object]] = {}
     sources = set()
     path = cache_path()
     cached = _read_cache(path) if use_cache else {}
     for part, modules in parts.items():
-        candidates = _candidates(_narrow(modules), training)
+        candidates = _candidates(_channels_last_allowed(modules, device), training)  # on the CPU
         key = _cache_key(model, part, precision, device, training, cap)
         record = cached.get(key)
         if (isinstance(record, dict) and isinstance(record.get("choice"), str) and record["choice"] in candidates

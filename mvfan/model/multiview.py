@@ -20,7 +20,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from mvfan.model.pfn import PillarFeatureNet, PointBatchNorm1d, cylinder_coords, decorate_bev, decorate_cylinder, decorated_channels
-from mvfan.ops.conv import MIN_CHANNELS_LAST_CPU, Conv2d
+from mvfan.ops.conv import Conv2d, channels_last_allowed
 from mvfan.ops.pillar_conv import PillarCanvas
 from mvfan.ops.pillarize import Pillars, pillar_to_points, pillarize
 from mvfan.structures import GridSpec
@@ -139,15 +139,15 @@ class MultiScaleResNet(nn.Module):
             self.up_norms.append(PointBatchNorm1d(out_channels, eps=_BN_EPS, momentum=_BN_MOMENTUM))
             previous, width = stride, channels
         self.crop_in_eval = True
-        # The stages' layout, set by a kernel plan (mvfan.engine.kernels); None: channels_last
-        # except on the CPU for networks narrower than MIN_CHANNELS_LAST_CPU (see mvfan/ops/conv.py).
+        # The stages' layout, set by a kernel plan (mvfan.engine.kernels); None: channels_last where
+        # mvfan.ops.conv.channels_last_allowed allows it for the stage widths.
         self.channels_last: Optional[bool] = None
 
     def uses_channels_last(self, device: torch.device) -> bool:
         """Whether the stages run in channels_last layout on ``device``."""
         if self.channels_last is not None:
             return self.channels_last
-        return device.type != "cpu" or min(self.stage_widths) >= MIN_CHANNELS_LAST_CPU
+        return channels_last_allowed(self.stage_widths, device)
 
     def stage_maps(self, canvas: Union[Tensor, PillarCanvas]) -> List[Tensor]:
         """(B, C_in, H, W) map or pillar canvas -> the stage outputs, stage s of shape (B, C_s, ceil(H / s), ceil(W / s))."""

@@ -30,7 +30,7 @@ Which one a machine runs is measured at start-up (:mod:`mvfan.engine.kernels`).
 
 from __future__ import annotations
 
-from typing import Optional, Sequence, Tuple
+from typing import Iterable, Optional, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -40,7 +40,10 @@ from mvfan.ops.common import autocast_dtype
 from mvfan.ops.common import pair as _pair
 from mvfan.ops.pillar_conv import PillarCanvas, conv2d_from_pillars
 
-__all__ = ["MIN_CHANNELS_LAST_CPU", "WEIGHT_GRADS", "Conv2d", "ConvTranspose2d", "conv2d_weight_grad", "conv_transpose2d_weight_grad"]
+__all__ = [
+    "MIN_CHANNELS_LAST_CPU", "WEIGHT_GRADS", "Conv2d", "ConvTranspose2d", "channels_last_allowed", "conv2d_weight_grad",
+    "conv_transpose2d_weight_grad",
+]
 
 WEIGHT_GRADS = ("native", "gemm")
 # torch 2.13's CPU (oneDNN) backward of a strided 1x1 convolution on a channels_last input with
@@ -51,6 +54,19 @@ MIN_CHANNELS_LAST_CPU = 16
 # the L2 cache while the k x k taps reuse it (measured 1.3x faster than whole-map GEMMs for 64
 # channels; no difference for 256).
 _CHUNK_VALUES = 1 << 20
+
+
+def channels_last_allowed(widths: Iterable[int], device: torch.device) -> bool:
+    """Whether convolutions of these channel widths may run in the channels_last layout on ``device``.
+
+    Everywhere but on the CPU; there only when no width is below :data:`MIN_CHANNELS_LAST_CPU`
+    (no widths at all: allowed). Which widths count is the caller's: the kernel plan passes every
+    convolution's input and output widths (:mod:`mvfan.engine.kernels`), a view ResNet without a
+    plan its stage widths (:meth:`mvfan.model.multiview.MultiScaleResNet.uses_channels_last`).
+    """
+    if torch.device(device).type != "cpu":
+        return True
+    return min(widths, default=MIN_CHANNELS_LAST_CPU) >= MIN_CHANNELS_LAST_CPU
 
 
 def _rows_nhwc(t: Tensor, pad_bottom: int, pad_right: int, pad_top: int = 0, pad_left: int = 0) -> Tensor:
