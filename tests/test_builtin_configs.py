@@ -13,7 +13,7 @@ import pytest
 import yaml
 
 from mvfan.config import CONFIG_DIR, Config, builtin_config_names, config_from_dict, config_to_dict, load_config
-from mvfan.config_files import read_config_source
+from mvfan.config.files import read_config_source
 from mvfan.errors import ConfigError
 from regen_resolved_configs import FIXTURES, field_differences, shipped_configs
 

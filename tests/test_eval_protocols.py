@@ -152,7 +152,7 @@ def test_the_default_has_no_offsets_and_the_1_0_3_option_has_them():
 
 
 def test_protocol_names_are_checked_per_dataset():
-    from mvfan.protocol_names import resolve_protocol
+    from mvfan.config.protocols import resolve_protocol
     assert resolve_protocol("vod") == "vod" and resolve_protocol("astyx", "") == "astyx"
     assert resolve_protocol("vod", "vod-devkit-1.0.3") == "vod-devkit-1.0.3"
     assert resolve_protocol("astyx", "astyx-rpfa") == "astyx-rpfa"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 from typing import Dict, Optional, Sequence
 
+from mvfan.config.protocols import resolve_protocol
 from mvfan.data.astyx import AstyxDataset, astyx_objects_to_boxes
 from mvfan.data.vod import VodDataset
 from mvfan.errors import MvfanError, PathLike
@@ -14,7 +15,6 @@ from mvfan.eval.boxes import EvalBoxes
 from mvfan.eval.detection_files import astyx_detection_records, check_complete, read_astyx_dir, read_kitti_dir, vod_detection_records
 from mvfan.eval.protocol import ProtocolResult
 from mvfan.eval.vod import PROTOCOL_DEVKIT_1_0_3, evaluate_vod
-from mvfan.protocol_names import resolve_protocol
 from mvfan.structures import Detections
 
 __all__ = ["astyx_ground_truth", "evaluate_detections", "evaluate_prediction_dir", "load_ground_truth", "vod_ground_truth"]

@@ -92,7 +92,7 @@ class MVFAN(nn.Module):
         decode: keyword arguments of :func:`mvfan.model.postprocess.decode_detections`.
         attention_logits: ``"dot"`` or ``"cosine"``, the logits of every attention map (mvfan.model.attention).
         pm_residual: the Positional Map's output ``F + gamma * (w @ F)`` instead of ``w @ F``.
-        The remaining arguments are the widths and depths of ModelConfig (config.py).
+        The remaining arguments are the widths and depths of ModelConfig (mvfan/config/schema.py).
     """
 
     def __init__(

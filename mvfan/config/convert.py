@@ -1,4 +1,4 @@
-"""The generic engine behind :mod:`mvfan.config`: frozen dataclasses built strictly from YAML.
+"""The generic conversion behind :mod:`mvfan.config`: frozen dataclasses built strictly from YAML.
 
 Driven by the type hints of the dataclasses: str, int, float, bool, ``Literal``, ``Optional``,
 fixed and variable ``Tuple``, ``Dict`` and nested dataclasses. Unknown keys, wrong types and

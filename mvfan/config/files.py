@@ -19,10 +19,10 @@ from typing import Any, Dict, List, Mapping, Tuple, Union, get_args, get_origin,
 
 import yaml
 
-from mvfan.config_engine import check_partial, describe, read_yaml_text, section_keys, unknown_key
+from mvfan.config.convert import check_partial, describe, read_yaml_text, section_keys, unknown_key
 from mvfan.errors import ConfigError, PathLike
 
-CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 
 Comments = Dict[Tuple[str, ...], Tuple[str, ...]]
 
@@ -199,7 +199,7 @@ def _comments(text: str) -> Tuple[Tuple[str, ...], Comments]:
 
 
 def commented_dump(text: str, src: ConfigSource) -> str:
-    """Add the files' comments to ``text``, the :func:`~mvfan.config.dump_config` of ``src``'s config.
+    """Add the files' comments to ``text``, the :func:`~mvfan.config.load.dump_config` of ``src``'s config.
 
     Every line of ``text`` stays as it is; each section and field gets the comment lines of the
     file its value stands in, and the opening comment of ``src.path`` comes first.

@@ -1,11 +1,14 @@
-"""The `mvfan bench` subcommand (latency per frame; see :mod:`mvfan.bench`)."""
+"""The `mvfan bench` command (latency per frame; see :mod:`mvfan.bench`)."""
 
 from __future__ import annotations
 
 import argparse
 import json
 
+from mvfan.cli.args import add_no_progress
 from mvfan.errors import MvfanError
+
+__all__ = ["add_bench"]
 
 BENCH_HELP = """\
 End-to-end inference latency per frame (pre-processing, network, decoding and NMS) of
@@ -20,7 +23,7 @@ when found (--astyx-root, else ../shared/datasets/astyx_hires2019), otherwise si
 """
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def add_bench(sub: argparse._SubParsersAction) -> None:
     from mvfan.bench import INPUTS, MODELS, PRECISIONS, SCALING_POINTS
 
     p = sub.add_parser("bench", help="inference latency per frame of PointPillars and MVFAN (median, p90, stages, memory)",
@@ -42,14 +45,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--points", default=",".join(str(n) for n in SCALING_POINTS),
                    help="points per frame for --scaling (default 250,1000,2000,5000,10000)")
     p.add_argument("--json", action="store_true", help="print the figures as one JSON object {\"machine\": {...}, INPUT: {MODEL: {PRECISION: {...}}}}")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(run=run)
+    add_no_progress(p)
+    p.set_defaults(run=run_bench)
 
 
-def run(args: argparse.Namespace) -> int:
+def run_bench(args: argparse.Namespace) -> int:
     import sys
 
-    from mvfan.bench import INPUTS, MODELS, PRECISIONS, BenchOptions, split_names, format_results, run_bench
+    from mvfan.bench import INPUTS, MODELS, PRECISIONS, BenchOptions, format_results, run_bench as bench, split_names
 
     try:
         points = [int(t) for t in args.points.split(",") if t.strip()]
@@ -70,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
 
     log = (lambda msg: print(msg, file=sys.stderr)) if args.json else print
     try:
-        results = run_bench(opts, log=log)
+        results = bench(opts, log=log)
     except Interrupted as err:  # run_bench has stopped its worker processes and removed its inputs
         raise err.note("no figures; the worker processes are stopped")
     print(json.dumps(results, indent=1) if args.json else format_results(results))
