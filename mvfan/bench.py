@@ -19,8 +19,8 @@ alike and the MVFAN / PointPillars ratio survives it. Peak memory is the worker'
 (the whole process: Python, torch, data, model) on the CPU, or the peak allocated device memory
 on CUDA: a process per configuration keeps each figure its own. The JSON names the machine
 (CPU model, instruction sets, the kernels torch runs, native bf16, threads) and, per figure, the
-precision and why it was chosen, and the layout of the 2D networks. VoD inputs are simulated; Astyx inputs are the real frames when ``--astyx-root``
-holds the release, else simulated. Weights are random (seeded): latency does not depend on them,
+precision and why it was chosen, and the layout of the 2D networks. VoD inputs are simulated; Astyx inputs are the
+frames of the release that ``--astyx-root`` or ``$MVFAN_ASTYX_ROOT`` names (a simulated one works too). Weights are random (seeded): latency does not depend on them,
 except that NMS gets fewer boxes than a trained model gives (``decode_full_ms``, decoding with
 every anchor above a zero threshold, bounds that cost).
 
@@ -70,18 +70,21 @@ def split_names(text: str, allowed: Sequence[str], what: str) -> List[str]:
     return names
 
 
-def find_astyx_root(given: Optional[str]) -> Optional[Path]:
-    """The real Astyx release: ``given``, else ``../shared/datasets/astyx_hires2019`` beside the repository or cwd."""
-    candidates = [Path(given)] if given else [
-        Path.cwd().parent / "shared" / "datasets" / "astyx_hires2019",
-        Path(__file__).resolve().parents[2] / "shared" / "datasets" / "astyx_hires2019",
-    ]
-    for c in candidates:
-        if (c / "radar_6455").is_dir():
-            return c
-    if given:
-        raise MvfanError(f"--astyx-root {given}: no Astyx release there (expected a radar_6455/ folder)")
-    return None
+ASTYX_ROOT_ENV = "MVFAN_ASTYX_ROOT"
+
+
+def find_astyx_root(given: Optional[str]) -> Path:
+    """The Astyx HiRes2019 release the ``astyx`` input reads: ``given`` (``--astyx-root``), else ``$MVFAN_ASTYX_ROOT``."""
+    where = f"--astyx-root {given}" if given else f"{ASTYX_ROOT_ENV}={os.environ.get(ASTYX_ROOT_ENV, '')}"
+    given = given or os.environ.get(ASTYX_ROOT_ENV)
+    if not given:
+        raise MvfanError(f"the astyx input (and --scaling) reads an Astyx HiRes2019 release: give --astyx-root DIR or set "
+                         f"{ASTYX_ROOT_ENV}=DIR (a simulated one: `mvfan simulate --format astyx --out DIR`), or leave astyx "
+                         "out of --inputs")
+    root = Path(given)
+    if not (root / "radar_6455").is_dir():
+        raise MvfanError(f"{where}: no Astyx release there (expected a radar_6455/ folder)")
+    return root
 
 
 # ---------------------------------------------------------------------------------------- worker
@@ -374,21 +377,17 @@ def _prepare_inputs(tmp: Path, opts: BenchOptions) -> Dict[str, Dict[str, str]]:
     n = max(opts.frames + opts.warmup, 8)
     roots: Dict[str, Dict[str, str]] = {}
     needed = {"astyx"} if opts.scaling else set(opts.inputs)
+    if "astyx" in needed:  # first: a missing release is an error before anything is simulated
+        root = find_astyx_root(opts.astyx_root)
+        split = opts.astyx_split or ("dev_val" if (root / "ImageSets" / "dev_val.txt").is_file() else "train")
+        roots["astyx"] = {"root": str(root), "split": split, "source": f"{root}, split {split}"}
     if "vod_1scan" in needed:
         write_dataset("vod", tmp / "vod_1scan", n, scans=1, seed=0, progress=False, val_fraction=0.0)
         roots["vod_1scan"] = {"root": str(tmp / "vod_1scan"), "split": "train", "source": "simulated"}
     if "vod_5scan" in needed:
         write_dataset("vod", tmp / "vod_5scan", n, scans=5, seed=0, progress=False, val_fraction=0.0)
         roots["vod_5scan"] = {"root": str(tmp / "vod_5scan"), "split": "train", "source": "simulated"}
-    if "astyx" in needed:
-        real = find_astyx_root(opts.astyx_root)
-        if real is not None:
-            split = opts.astyx_split or ("dev_val" if (real / "ImageSets" / "dev_val.txt").is_file() else "train")
-            roots["astyx"] = {"root": str(real), "split": split, "source": f"real ({real}, split {split})"}
-        else:
-            write_dataset("astyx", tmp / "astyx", n, seed=0, progress=False, val_fraction=0.0)
-            roots["astyx"] = {"root": str(tmp / "astyx"), "split": "train", "source": "simulated"}
-    return roots
+    return {name: roots[name] for name in INPUTS if name in roots}
 
 
 def resolve_precisions(names: Sequence[str], device: str) -> Dict[str, str]:
@@ -440,7 +439,7 @@ def run_bench(opts: BenchOptions, log=print) -> Dict[str, Any]:
         return out
 
 
-def _tables(results: Dict[str, Any]) -> Dict[str, Any]:
+def result_tables(results: Dict[str, Any]) -> Dict[str, Any]:
     """The ``{INPUT or POINTS: {MODEL: {PRECISION: figures}}}`` part of :func:`run_bench`'s result."""
     if "scaling" in results:
         return results["scaling"]
@@ -450,7 +449,7 @@ def _tables(results: Dict[str, Any]) -> Dict[str, Any]:
 def ratios(results: Dict[str, Any]) -> Dict[str, Dict[str, float]]:
     """MVFAN / PointPillars median latency per input and precision (where both ran)."""
     out: Dict[str, Dict[str, float]] = {}
-    for name, models in _tables(results).items():
+    for name, models in result_tables(results).items():
         if "mvfan" in models and "pointpillars" in models:
             for precision, fig in models["mvfan"].items():
                 pp = models["pointpillars"].get(precision)
@@ -463,7 +462,7 @@ def format_results(results: Dict[str, Any]) -> str:
     """The human-readable tables of :func:`run_bench`'s result."""
     lines: List[str] = []
     scaling = "scaling" in results
-    table = _tables(results)
+    table = result_tables(results)
     if results.get("machine"):
         from mvfan.engine.machine import MachineInfo
 

@@ -36,12 +36,25 @@ def test_bench_json_layout_and_ratio():
     assert r == out["vod_1scan"]["mvfan"]["bf16"]["median_ms"] / out["vod_1scan"]["pointpillars"]["bf16"]["median_ms"]
 
 
-def test_bench_scaling_runs_a_fixed_point_count():
-    # Points drawn from the real Astyx frames when ../shared holds them, else from simulated ones.
-    proc = _bench("--scaling", "--points", "300", "--models", "mvfan", "--precisions", "bf16", "--frames", "1", "--warmup", "0", "--json")
+def test_bench_scaling_runs_a_fixed_point_count(tmp_path):
+    # Points drawn from the frames of an Astyx release: here a simulated one.
+    subprocess.run([sys.executable, "-m", "mvfan", "simulate", "--format", "astyx", "--out", str(tmp_path / "astyx"), "--frames", "8",
+                    "--no-progress"], check=True, capture_output=True, timeout=600)
+    proc = _bench("--scaling", "--points", "300", "--models", "mvfan", "--precisions", "bf16", "--frames", "1", "--warmup", "0", "--json",
+                  "--astyx-root", str(tmp_path / "astyx"))
     assert proc.returncode == 0, proc.stderr
     fig = json.loads(proc.stdout)["scaling"]["300"]["mvfan"]["bf16"]
     assert fig["points_mean"] == 300 and fig["median_ms"] > 0
+
+
+def test_bench_names_both_ways_to_give_the_astyx_release(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != "MVFAN_ASTYX_ROOT"}
+    for args in (["--inputs", "astyx"], ["--scaling"]):
+        proc = subprocess.run([sys.executable, "-m", "mvfan", "bench", *args], capture_output=True, text=True, timeout=600, env=env)
+        assert proc.returncode == 2 and "--astyx-root DIR" in proc.stderr and "MVFAN_ASTYX_ROOT" in proc.stderr, proc.stderr
+    env["MVFAN_ASTYX_ROOT"] = str(tmp_path)
+    proc = subprocess.run([sys.executable, "-m", "mvfan", "bench", "--inputs", "astyx"], capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 2 and f"MVFAN_ASTYX_ROOT={tmp_path}: no Astyx release there" in proc.stderr, proc.stderr
 
 
 def test_bench_refuses_unknown_names():

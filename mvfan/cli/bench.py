@@ -17,9 +17,10 @@ machine computes fastest (auto; or fp32, bf16): median and p90 over the timed fr
 warm-up, a per-stage breakdown, peak memory, and the MVFAN / PointPillars ratio of the same run.
 Each configuration runs in its own process; the processes of one input time their frames in
 alternating blocks, so that machine noise hits both models alike. The output names the machine
-(CPU, instruction sets, precision). VoD inputs are simulated; Astyx inputs are the real release
-when found (--astyx-root, else ../shared/datasets/astyx_hires2019), otherwise simulated.
---scaling times Astyx-like frames of 250 to 10k points instead.
+(CPU, instruction sets, precision). VoD inputs are simulated; Astyx inputs are the frames of
+the release that --astyx-root or the environment variable MVFAN_ASTYX_ROOT names (a simulated
+one, `mvfan simulate --format astyx`, works too). --scaling times Astyx-like frames of 250 to
+10k points instead, drawn from that release.
 """
 
 
@@ -34,7 +35,7 @@ def add_bench(sub: argparse._SubParsersAction) -> None:
                    "where this machine computes it natively, else fp32)")
     p.add_argument("--frames", type=int, default=30, help="timed frames per configuration (default 30)")
     p.add_argument("--warmup", type=int, default=5, help="untimed frames first (default 5)")
-    p.add_argument("--astyx-root", help="the Astyx HiRes2019 release (default: ../shared/datasets/astyx_hires2019 when present)")
+    p.add_argument("--astyx-root", help="the Astyx HiRes2019 release, for the astyx input and --scaling (default: $MVFAN_ASTYX_ROOT)")
     p.add_argument("--astyx-split", help="Astyx split list to read (default dev_val when listed, else train)")
     p.add_argument("--reference", action="store_true", help="time the plain model instead of the optimised inference path")
     p.add_argument("--default-malloc", action="store_true",
