@@ -1,34 +1,27 @@
-"""Training-step throughput of two settings compared in one process, and where a step's time goes.
+"""Where a training step's time goes, stage by stage, and how far it is from the FLOP floor.
 
-Times optimizer steps (forward, loss, backward, clip, AdamW) of a config on simulated data (or the
-real Astyx frames with --data-root) under two settings, alternating blocks of 5 steps so that
-machine noise hits both alike:
-
-* ``--compare deterministic``: torch's deterministic kernels (what `mvfan train` uses on the CPU)
-  against the default kernels;
-* ``--compare layout``: the 2D networks in channels_last against the default layout (torch's kernels);
-* ``--compare precision``: bf16 autocast against fp32, both with the kernels ``auto`` picks for each;
-* ``--compare kernels``: two kernel settings of ``train.kernels`` (``--kernels A,B``, default
-  ``auto,native``: the plan measured for this machine against channels_last with torch's kernels).
-
-``--profile`` then times the stages of setting A's steps, forward and backward: the view networks,
-the Positional Map, the radar backbone, the BEV backbone, the head, the loss and the optimizer
-(backward times are the spans between the gradients reaching successive stage outputs, so the
-scatter between two stages counts to the later one). ``--floor`` counts a step's FLOPs (torch's
-FLOP counter) and divides them by the machine's matrix-product peak, measured in the same process.
+Times optimizer steps of a config (forward, loss, backward, clip, AdamW: the step of
+benchmarks/train_steps.py, as `mvfan train` takes it) on simulated data (or the real frames with
+--data-root) in one process, with the kernels of one ``train.kernels`` setting, and splits them into
+stages, forward and backward: the view networks, the Positional Map, the radar backbone, the BEV
+backbone, the head, the loss and the optimizer (backward times are the spans between the gradients
+reaching successive stage outputs, so the scatter between two stages counts to the later one).
+``--floor`` also counts a step's FLOPs (torch's FLOP counter) and divides them by the machine's
+matrix-product peak, measured in the same process. To compare two settings (kernels, layout,
+precision, deterministic kernels, heap) or two checkouts, time them in alternating processes with
+benchmarks/train_steps.py.
 
     python benchmarks/bench_train.py --config demo --steps 20
-    python benchmarks/bench_train.py --config astyx_pointpillars --compare kernels --batch-size 2 \\
-        --data-root ../shared/datasets/astyx_hires2019 --split dev_train --profile
+    python benchmarks/bench_train.py --config astyx_pointpillars --batch-size 2 \\
+        --data-root ../shared/datasets/astyx_hires2019 --split dev_train --floor
 
-Prints the machine (CPU, instruction sets, precision), frames per second of each setting and their ratio.
+Prints the machine (CPU, instruction sets, precision), the plan, and the stage table.
 """
 
 from __future__ import annotations
 
 import argparse
 import statistics
-import sys
 import tempfile
 import time
 from dataclasses import fields, is_dataclass
@@ -40,12 +33,14 @@ import torch
 from mvfan.config import load_config
 from mvfan.data.build import build_dataset
 from mvfan.data.collate import collate
-from mvfan.engine.kernels import KERNEL_SETTINGS, apply_plan, choose_plan
+from mvfan.engine.kernels import KERNEL_SETTINGS
 from mvfan.engine.machine import describe
 from mvfan.engine.memory import retain_freed_memory
-from mvfan.engine.precision import autocast, resolve_precision
+from mvfan.engine.precision import resolve_precision
 from mvfan.model import build_model
 from mvfan.sim import write_dataset
+
+from train_steps import lay_out, make_step  # benchmarks/train_steps.py: the one training step
 
 STAGES = ("bev_view", "cyl_view", "pos_map", "radar_backbone", "backbone", "head")
 
@@ -109,18 +104,18 @@ class StageClock:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default="demo")
-    parser.add_argument("--compare", choices=("deterministic", "layout", "precision", "kernels"), default="kernels")
-    parser.add_argument("--kernels", default="auto,native", help="--compare kernels: two train.kernels settings A,B (default auto,native)")
-    parser.add_argument("--steps", type=int, default=20, help="timed steps per setting, in blocks of 5 (rounded down, at least 5; default 20)")
+    parser.add_argument("--kernels", default="auto", help=f"the train.kernels setting ({', '.join(KERNEL_SETTINGS)}; default auto)")
+    parser.add_argument("--steps", type=int, default=20, help="timed steps (at least 3; default 20)")
     parser.add_argument("--batch-size", type=int, default=None, help="default: the config's train.batch_size")
     parser.add_argument("--precision", default=None, help="default: the config's train.precision (auto: by the machine)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--data-root", default=None, help="a real dataset root (default: simulated frames)")
     parser.add_argument("--split", default="train")
-    parser.add_argument("--profile", action="store_true", help="then time the stages of setting A, forward and backward")
-    parser.add_argument("--floor", action="store_true", help="then count setting A's FLOPs per step, measure the matrix-product "
-                        "peak of this machine in its precision, and print the FLOP floor of a step against its median time")
+    parser.add_argument("--floor", action="store_true", help="also count a step's FLOPs, measure the matrix-product peak of this "
+                        "machine in its precision, and print the FLOP floor of a step against its median time")
     args = parser.parse_args()
+    if args.kernels not in KERNEL_SETTINGS:
+        parser.error(f"--kernels: expected one of {', '.join(KERNEL_SETTINGS)}, got {args.kernels!r}")
     if args.threads:
         torch.set_num_threads(args.threads)
     # As `mvfan train` runs: freed memory kept for reuse (MVFAN_MALLOC=default: glibc's defaults).
@@ -129,9 +124,6 @@ def main() -> None:
     cfg = load_config(args.config)
     batch_size = args.batch_size or cfg.train.batch_size
     precision, why = resolve_precision(args.precision or cfg.train.precision, device)
-    kernel_pair = args.kernels.split(",")
-    if len(kernel_pair) != 2 or any(k not in KERNEL_SETTINGS for k in kernel_pair):
-        parser.error(f"--kernels: expected two of {', '.join(KERNEL_SETTINGS)} separated by a comma, got {args.kernels!r}")
 
     with tempfile.TemporaryDirectory() as tmp:
         root = args.data_root
@@ -142,70 +134,18 @@ def main() -> None:
         batches = [collate([ds[(i * batch_size + j) % len(ds)] for j in range(batch_size)]) for i in range(8)]
     torch.use_deterministic_algorithms(True, warn_only=True)
     torch.utils.deterministic.fill_uninitialized_memory = False
-    names = {"deterministic": ("deterministic kernels", "default kernels"), "layout": ("channels_last", "default layout"),
-             "precision": ("bf16", "fp32"), "kernels": (f"kernels {kernel_pair[0]}", f"kernels {kernel_pair[1]}")}[args.compare]
-    precisions = {True: precision, False: precision}
-    if args.compare == "precision":
-        precisions = {True: "bf16", False: "fp32"}
-    settings = {True: kernel_pair[0], False: kernel_pair[1]} if args.compare == "kernels" else {True: "auto", False: "auto"}
-    if args.compare == "layout":
-        settings = {True: "native", False: "contiguous"}
-    models = {}
-    for setting in (True, False):
-        torch.manual_seed(0)
-        model = build_model(cfg).train()
-        plan = choose_plan(model, device, precisions[setting], settings[setting], log=lambda m: print(f"bench_train: {m}", file=sys.stderr))
-        apply_plan(model, plan)
-        print(f"  {names[0 if setting else 1]}: {precisions[setting]}, {plan.describe()}")
-        models[setting] = (model, torch.optim.AdamW(model.parameters(), lr=1e-4))
-
-    def step(setting: bool, batch, clock: StageClock = None) -> Dict[str, float]:
-        model, opt = models[setting]
-        t0 = time.perf_counter()
-        with autocast(precisions[setting], device):
-            out = model(batch.points)
-        t1 = time.perf_counter()
-        loss = model.loss(out, batch)
-        t2 = time.perf_counter()
-        opt.zero_grad(set_to_none=True)
-        loss.total.backward()
-        t3 = time.perf_counter()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
-        opt.step()
-        t4 = time.perf_counter()
-        own = clock.backward_done(t2, t3) if clock is not None else 0.0
-        return {"forward": t1 - t0, "loss": t2 - t1, "backward": t3 - t2, "loss_backward": own, "optimizer": t4 - t3}
-
-    def apply(setting: bool) -> None:
-        if args.compare == "deterministic":
-            torch.use_deterministic_algorithms(setting, warn_only=True)
-            torch.utils.deterministic.fill_uninitialized_memory = False
-
-    for setting in (True, False):  # warm-up
-        apply(setting)
-        for b in batches[:2]:
-            step(setting, b)
-    times = {True: [], False: []}
-    for block in range(max(1, args.steps // 5)):
-        for setting in ((True, False) if block % 2 == 0 else (False, True)):
-            apply(setting)
-            for i in range(5):
-                t = time.perf_counter()
-                step(setting, batches[(block * 5 + i) % len(batches)])
-                times[setting].append(time.perf_counter() - t)
-    fps = {k: batch_size / statistics.median(v) for k, v in times.items()}
+    torch.manual_seed(0)
+    model = build_model(cfg).train()
+    layout = lay_out(model, device, precision, args.kernels)
+    step = make_step(model, precision, device)
+    for b in batches[:2]:  # warm-up
+        step(b)
     print(f"machine: {describe(device).line()}")
-    print(f"config {args.config}, batch {batch_size}, precision {precision if args.compare != 'precision' else 'bf16 vs fp32'} "
-          f"({why}), freed memory {'kept' if retained else 'returned (glibc defaults)'}, "
-          f"{len(times[True])} steps per setting (median; min-max ms)")
-    for setting, name in zip((True, False), names):
-        ms = [1000 * v for v in times[setting]]
-        print(f"  {name + ':':<24} {fps[setting]:6.3f} frames/s ({statistics.median(ms):.0f} ms/step; {min(ms):.0f}-{max(ms):.0f})")
-    print(f"  {names[0]} / {names[1]} throughput: {fps[True] / fps[False]:.3f}")
-    if args.profile:
-        profile(models[True][0], lambda b, c: step(True, b, c), batches, args.steps, batch_size)
+    print(f"config {args.config}, batch {batch_size}, precision {precision} ({why}), {layout}, freed memory "
+          f"{'kept' if retained else 'returned (glibc defaults)'}")
+    step_s = profile(model, step, batches, args.steps, batch_size)
     if args.floor:
-        floor(lambda b: step(True, b), batches[0], precisions[True], statistics.median(times[True]), batch_size)
+        floor(step, batches[0], precision, step_s, batch_size)
     torch.use_deterministic_algorithms(False)
 
 
@@ -240,8 +180,8 @@ def _timed(fn) -> float:
     return time.perf_counter() - start
 
 
-def profile(model, run_step, batches, steps: int, batch_size: int) -> None:
-    """Median time per stage over ``steps`` steps of the given setting, forward and backward."""
+def profile(model, run_step, batches, steps: int, batch_size: int) -> float:
+    """Median time per stage over ``steps`` steps, forward and backward; returns a step's time, the sum of those medians (s)."""
     clock = StageClock(model)
     totals: Dict[str, List[float]] = {}
     for i in range(max(3, steps)):
@@ -250,7 +190,7 @@ def profile(model, run_step, batches, steps: int, batch_size: int) -> None:
     clock.remove()
     med = {k: statistics.median(v) for k, v in totals.items()}
     step_s = med["forward"] + med["loss"] + med["backward"] + med["optimizer"]
-    print(f"\nwhere a step goes (median ms over {len(totals['forward'])} steps, batch {batch_size}; {step_s * 1000:.0f} ms a step):")
+    print(f"where a step goes (median ms over {len(totals['forward'])} steps, batch {batch_size}; {step_s * 1000:.0f} ms a step):")
     print(f"  {'stage':<16}{'forward':>10}{'backward':>10}")
     fwd_named = bwd_named = 0.0
     for name in STAGES:
@@ -263,6 +203,7 @@ def profile(model, run_step, batches, steps: int, batch_size: int) -> None:
     print(f"  {'loss':<16}{1000 * med['loss']:>10.1f}{1000 * med['loss_backward']:>10.1f}")
     print(f"  {'optimizer':<16}{1000 * med['optimizer']:>10.1f}")
     print(f"  {'total':<16}{1000 * med['forward'] + 1000 * med['loss']:>10.1f}{1000 * med['backward']:>10.1f}")
+    return step_s
 
 
 if __name__ == "__main__":
