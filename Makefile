@@ -11,7 +11,7 @@ AVX2_ENV := ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2 MKL_ENABLE_INSTRUCT
 # The tests whose results depend on those kernels' float rounding: models and ops.
 KERNEL_TESTS := tests/test_model.py tests/test_model_configs.py tests/test_model_head.py tests/test_model_views.py \
 	tests/test_ops_conv.py tests/test_ops_iou.py tests/test_ops_points.py tests/test_fast_inference.py tests/test_kernels.py \
-	tests/test_attention_options.py
+	tests/test_attention_options.py tests/test_deploy.py
 
 .PHONY: demo test test-avx2 venv clean
 
@@ -19,7 +19,7 @@ $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet $(TORCH_PIN)
-	$(PY) -m pip install --quiet -e '.[dev]'
+	$(PY) -m pip install --quiet -e '.[dev,deploy]'
 	# The official VoD devkit for tests/test_vod_devkit.py (numba); the test skips where it does not install.
 	-$(PY) -m pip install --quiet -e '.[devkit]'
 	touch $@

@@ -25,7 +25,7 @@ LAYERS: Tuple[Tuple[str, Tuple[str, ...]], ...] = (
     ("data/model", ("mvfan.data", "mvfan.model")),
     ("eval", ("mvfan.eval",)),
     ("sim/viz", ("mvfan.sim", "mvfan.viz")),
-    ("engine", ("mvfan.engine", "mvfan.bench")),
+    ("engine", ("mvfan.engine", "mvfan.bench", "mvfan.deploy")),
     ("cli", ("mvfan.cli", "mvfan.__main__")),
 )
 

@@ -41,12 +41,26 @@ def add_runtime_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="auto",
                    help="auto (default): bf16 where this machine computes it natively (AMX or AVX512-BF16 CPUs, "
                    "bf16 GPUs), else fp32")
+    add_backend(p)
     add_no_progress(p)
+
+
+BACKENDS = ("torch", "onnxruntime", "openvino")
+
+
+def add_backend(p: argparse.ArgumentParser) -> None:
+    """Which runtime runs the network (docs/deploy.md)."""
+    p.add_argument("--backend", choices=BACKENDS,
+                   help="torch (the default for a checkpoint), onnxruntime (the default for an exported .onnx file) or openvino "
+                   "(the default for an .xml file); a checkpoint run by onnxruntime or openvino is exported in memory first. "
+                   "The exported backends run on the CPU, ONNX Runtime in fp32, OpenVINO in fp32 or bf16 "
+                   "(needs pip install 'mvfan[deploy]')")
 
 
 def add_checkpoint_inputs(p: argparse.ArgumentParser) -> None:
     """The checkpoint to run, the split it runs on, and how (predict, visualize)."""
-    p.add_argument("--checkpoint", help="checkpoint file (RUN_DIR/checkpoints/best.pt or last.pt); the model is rebuilt from it alone")
+    p.add_argument("--checkpoint", help="checkpoint file (RUN_DIR/checkpoints/best.pt or last.pt), or a model exported by `mvfan export` "
+                   "(.onnx, OpenVINO .xml); the model is rebuilt from it alone")
     add_data_root(p, help="dataset root (default: data.root of the checkpoint's config)")
     p.add_argument("--split", default="val", help="split to run on (default val)")
     add_runtime_options(p)

@@ -23,12 +23,63 @@ def _load(args: argparse.Namespace):
     if args.batch_size < 1:
         raise MvfanError(f"--batch-size: must be >= 1, got {args.batch_size}")
     device = select_device(args.device)
-    model, cfg, _ = load_model(args.checkpoint, device)
-    precision, why = resolve_precision(args.precision, device, what="--precision")
-    check_precision(precision, device)
-    print(f"mvfan {args.command}: precision {precision} ({why})", file=sys.stderr)
+    backend = checkpoint_backend(args.checkpoint, getattr(args, "backend", None))
+    if backend != "torch":
+        model, cfg, precision = load_exported(args.checkpoint, backend, device, args.precision, args.command)
+    else:
+        model, cfg, _ = load_model(args.checkpoint, device)
+        precision, why = resolve_precision(args.precision, device, what="--precision")
+        check_precision(precision, device)
+        print(f"mvfan {args.command}: precision {precision} ({why})", file=sys.stderr)
     dataset = build_dataset(cfg, args.split, train=False, root=args.data_root or cfg.data.root)
     return model, cfg, dataset, device, precision
+
+
+EXPORTED_SUFFIXES = {".onnx": "onnxruntime", ".xml": "openvino"}
+
+
+def checkpoint_backend(path, backend: Optional[str]) -> str:
+    """The backend that runs ``path``: ``backend`` if given, else from the file's suffix."""
+    suffix = Path(str(path)).suffix if path else ""
+    if backend is None:
+        return EXPORTED_SUFFIXES.get(suffix, "torch")
+    if backend == "torch" and suffix in EXPORTED_SUFFIXES:
+        raise MvfanError(f"--checkpoint {path}: an exported model runs with --backend onnxruntime or openvino, not torch")
+    if backend == "onnxruntime" and suffix == ".xml":
+        raise MvfanError(f"--checkpoint {path}: an OpenVINO model runs with --backend openvino")
+    return backend
+
+
+def load_exported(path, backend: str, device, precision_arg: str, command: str):
+    """(model, cfg, precision) of an exported file, or of a checkpoint exported in memory, run by ``backend``.
+
+    The precision is the runtime's: ONNX Runtime fp32; OpenVINO fp32, or bf16 where ``auto`` finds
+    this CPU computing it natively. The returned precision is what the engine passes to its own
+    (PyTorch) pre- and post-processing: fp32.
+    """
+    from mvfan.deploy.runtime import ExportedModel
+    from mvfan.engine.precision import resolve_precision
+
+    if device.type != "cpu":
+        raise MvfanError(f"--backend {backend} runs on the CPU; drop --device {device} or use --backend torch")
+    if precision_arg == "fp16" or (backend == "onnxruntime" and precision_arg == "bf16"):
+        raise MvfanError(f"--backend {backend}: --precision {precision_arg} is not available"
+                         + ("; ONNX Runtime runs fp32 (OpenVINO also runs bf16)" if backend == "onnxruntime" else "; use fp32 or bf16"))
+    precision = "fp32"
+    if backend == "openvino":
+        precision, _ = resolve_precision(precision_arg, device, what="--precision")
+    if Path(str(path)).suffix in EXPORTED_SUFFIXES:
+        model = ExportedModel.load(path, backend, precision=precision)
+    else:
+        from mvfan.deploy.export import onnx_bytes
+        from mvfan.engine.checkpoint import load_model
+
+        torch_model, cfg, _ = load_model(path, "cpu")
+        print(f"mvfan {command}: exporting {path} to ONNX in memory for {backend}", file=sys.stderr)
+        data, _ = onnx_bytes(torch_model, cfg, source=str(path))
+        model = ExportedModel.from_bytes(data, backend, precision=precision, source=str(path))
+    print(f"mvfan {command}: backend {model.describe()}", file=sys.stderr)
+    return model, model.config, "fp32"
 
 
 def add_predict(sub: argparse._SubParsersAction) -> None:

@@ -1,8 +1,9 @@
-"""The training commands: train, demo (simulate, train, evaluate and draw) and export (a checkpoint's weights alone)."""
+"""The training commands: train, demo (simulate, train, evaluate and draw) and export (a checkpoint's weights alone, or its network as ONNX / OpenVINO)."""
 
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from mvfan.cli.args import add_data_root, add_no_progress, add_overwrite
@@ -106,25 +107,78 @@ def run_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+EXPORT_FORMATS = ("weights", "onnx", "openvino")
+
+
 def add_export(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("export", help="write a checkpoint's weights and resolved config alone, to share or commit",
-                       description="Copy the model state and resolved config of a training checkpoint to a new file, without "
-                       "the optimizer, RNG states, metrics and run history. predict, evaluate and visualize read it like any "
-                       "checkpoint (torch.load with weights_only=True).")
+    p = sub.add_parser("export", help="write a checkpoint's weights alone, or its network as ONNX or OpenVINO for deployment",
+                       description="--format weights: copy the model state and resolved config of a training checkpoint to a new "
+                       "file, without the optimizer, RNG states, metrics and run history; predict, evaluate and visualize read it "
+                       "like any checkpoint (torch.load with weights_only=True). --format onnx: the learned network as one ONNX "
+                       "graph (opset 18, dynamic point and pillar counts) with the resolved config stored in it, checked against "
+                       "the PyTorch model before it is written; --format openvino: the same as OpenVINO IR (OUT.xml and OUT.bin). "
+                       "Exported files run with --backend onnxruntime or openvino wherever a checkpoint is accepted "
+                       "(docs/deploy.md; needs pip install 'mvfan[deploy]').")
     p.add_argument("checkpoint", help="a checkpoint file (RUN_DIR/checkpoints/best.pt or last.pt)")
-    p.add_argument("out", help="the file to write")
+    p.add_argument("out", help="the file to write (.pt, .onnx, or .xml for OpenVINO)")
+    p.add_argument("--format", choices=EXPORT_FORMATS, help="what to write (default: from OUT's suffix: .onnx onnx, .xml openvino, "
+                   "else weights)")
     add_overwrite(p, help="replace OUT if it exists")
     p.set_defaults(run=run_export)
+
+
+def _export_format(args: argparse.Namespace) -> str:
+    suffix = Path(args.out).suffix
+    guessed = {".onnx": "onnx", ".xml": "openvino"}.get(suffix, "weights")
+    fmt = args.format or guessed
+    if fmt == "onnx" and suffix != ".onnx":
+        raise MvfanError(f"--format onnx: name the file NAME.onnx, got {args.out}")
+    if fmt == "openvino" and suffix != ".xml":
+        raise MvfanError(f"--format openvino: name the file NAME.xml (NAME.bin is written beside it), got {args.out}")
+    return fmt
 
 
 def run_export(args: argparse.Namespace) -> int:
     from mvfan.engine.checkpoint import export_weights
     from mvfan.reliability import Interrupted
 
+    fmt = _export_format(args)
+    if fmt != "weights":
+        return _export_graph(args, fmt)
     try:
         path, src = export_weights(args.checkpoint, args.out, overwrite=args.overwrite)
     except Interrupted as err:  # the checkpoint is written to a temporary file and renamed: all or nothing
         raise err.note(f"{args.out} was not written" + (" (the file there is as it was)" if Path(args.out).exists() else ""))
     where = f"step {src['step']}, epoch {src['epoch']}" if "step" in src and "epoch" in src else "no training position recorded"
     print(f"mvfan export: wrote {path} ({path.stat().st_size / 1e6:.1f} MB), the weights and config of {args.checkpoint} ({where})")
+    return 0
+
+
+def _export_graph(args: argparse.Namespace, fmt: str) -> int:
+    from mvfan.deploy.export import OPSET, export_openvino, onnx_bytes
+    from mvfan.engine.checkpoint import load_model
+    from mvfan.io import write_atomic
+    from mvfan.reliability import Interrupted
+
+    out = Path(args.out)
+    if out.exists() and not args.overwrite:
+        raise MvfanError(f"{out}: exists; pass --overwrite to replace it")
+    model, cfg, _ = load_model(args.checkpoint, "cpu")
+    print(f"mvfan export: tracing the network of {args.checkpoint} ({cfg.data.dataset}, "
+          f"multi_view={cfg.model.multi_view}, positional_map={cfg.model.positional_map}, radar_assisted={cfg.model.radar_assisted}) "
+          f"to ONNX opset {OPSET}", file=sys.stderr)
+    try:
+        data, agreement = onnx_bytes(model, cfg, source=str(args.checkpoint))
+        if fmt == "onnx":
+            out.parent.mkdir(parents=True, exist_ok=True)
+            write_atomic(out, data)
+        else:
+            export_openvino(data, out, overwrite=args.overwrite)
+    except Interrupted as err:
+        raise err.note(f"{out} was not written" + (" (the file there is as it was)" if out.exists() else ""))
+    except MvfanError as err:
+        raise MvfanError(f"{out}: {err}") from None
+    size = out.stat().st_size + (out.with_suffix(".bin").stat().st_size if fmt == "openvino" else 0)
+    print(f"mvfan export: wrote {out} ({size / 1e6:.1f} MB, {fmt}); ONNX Runtime reproduces the model on a probe frame "
+          f"({agreement.describe()})")
     return 0

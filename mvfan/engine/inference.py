@@ -60,7 +60,7 @@ def iter_predictions(model: torch.nn.Module, dataset: RadarDataset, *, batch_siz
         # The optimised copy (folded BatchNorm, channels_last, stored bf16 weights) for fp32 and bf16;
         # fp16 (CUDA) runs the model itself under autocast.
         net = inner
-        if optimize and precision in ("fp32", "bf16"):
+        if optimize and precision in ("fp32", "bf16") and not getattr(inner, "is_exported", False):
             net = optimize_for_inference(inner, precision, device=device, kernels=kernels)
         loader = _batches(dataset, indices, batch_size, num_workers)
         for batch in tqdm(loader, desc=desc, unit="batch", disable=not progress, leave=False, dynamic_ncols=True):

@@ -30,10 +30,11 @@ from mvfan.model.losses import HeadLossConfig, anchor_head_loss, sigmoid_focal_l
 from mvfan.model.multiview import ViewEncoder
 from mvfan.model.positional_map import PositionalMap
 from mvfan.model.postprocess import decode_detections
-from mvfan.model.radar_backbone import RadarFeatureBackbone
+from mvfan.model.radar_backbone import RadarFeatureBackbone, RadarLevels
 from mvfan.ops.common import autocast_dtype
 from mvfan.ops.pillar_conv import PillarCanvas
-from mvfan.ops.pillarize import pillar_to_points
+from mvfan.ops.knn import knn
+from mvfan.ops.pillarize import Pillars, pillar_to_points
 from mvfan.ops.scatter import scatter_max
 from mvfan.structures import Batch, Detections, GridSpec, PointBatch
 
@@ -49,7 +50,7 @@ class ModelOutput:
         aux_logits: (N, 2) Positional Map logits (background, foreground) of the points the
             model kept, or None without the Positional Map.
         points_xyz: (N, 3) positions of the kept (in-range) points.
-        point_offsets: (B+1,) frame offsets of the kept points.
+        point_offsets: (B+1,) frame offsets of the kept points (None from a one-frame plan).
         anchor_layout: (rows, columns, anchors per cell) of the head map's anchor grid.
     """
 
@@ -58,8 +59,33 @@ class ModelOutput:
     anchor_classes: Tensor
     aux_logits: Optional[Tensor]
     points_xyz: Tensor
-    point_offsets: Tensor
+    point_offsets: Optional[Tensor]
     anchor_layout: Optional[Tuple[int, int, int]] = None
+
+
+@dataclass(frozen=True)
+class PointPlan:
+    """What a forward computes from the kept points' positions alone: indices and interpolation
+    weights, no learned weights (:meth:`MVFAN.plan`). The network proper
+    (:meth:`MVFAN.forward_planned`) reads them; an exported graph takes them as inputs (mvfan.deploy).
+
+    Attributes:
+        bev: the BEV pillars.
+        cylinder: the cylinder pillars (multi-view), else None.
+        cylinder_coords: (N, 3) the points' cylinder coordinates (rho, phi, z) (multi-view), else None.
+        neighbours: the kNN ``(idx, valid)`` of the points (Positional Map, the radar backbone's
+            first level), else None.
+        radar: the radar backbone's levels (radar-assisted), else None.
+        one_frame: the batch is one frame and the network runs without frame offsets (an exported
+            graph's form: every per-frame loop becomes one block).
+    """
+
+    bev: Pillars
+    cylinder: Optional[Pillars] = None
+    cylinder_coords: Optional[Tensor] = None
+    neighbours: Optional[Tuple[Tensor, Tensor]] = None
+    radar: Optional[RadarLevels] = None
+    one_frame: bool = False
 
 
 @dataclass(frozen=True)
@@ -147,6 +173,9 @@ class MVFAN(nn.Module):
         # Run the Positional Map and the radar backbone in fp32 under autocast (set by
         # optimize_for_inference; training keeps autocast everywhere).
         self.fp32_point_ops = False
+        # Hand the 2D networks dense canvases instead of pillar canvases (set by mvfan.deploy: a graph
+        # runs the first convolutions densely; the sparse form indexes by data-dependent counts).
+        self.dense_canvas = False
         self._anchor_cache: Dict[Tuple[Tuple[int, int], str], Tuple[Tensor, Tensor]] = {}
 
     # ------------------------------------------------------------------ forward
@@ -164,24 +193,63 @@ class MVFAN(nn.Module):
     def forward(self, points: PointBatch) -> ModelOutput:
         """Run the network on a packed point batch (inputs are not modified)."""
         kept = self._kept_points(points)
+        return self.forward_planned(kept.points, kept.offsets, self.plan(kept))
+
+    @torch.no_grad()
+    def plan(self, kept: PointBatch, one_frame: bool = False) -> PointPlan:
+        """The :class:`PointPlan` of points inside the BEV grid (:meth:`forward` crops them first).
+
+        ``one_frame``: plan for :meth:`forward_planned` without frame offsets (a one-frame batch).
+        """
         xyz, offsets = kept.xyz, kept.offsets  # (N, 3), (B+1,)
-        features = (kept.points - self.feature_mean) / self.feature_std  # (N, C)
+        if one_frame and offsets.numel() != 2:
+            raise ValueError(f"a one-frame plan needs a batch of one frame, got {offsets.numel() - 1}")
+        neighbours = None
+        ks = {m.k for m in ([self.pos_map.encoding] if self.pos_map is not None else [])}
+        ks |= {self.radar_backbone.blocks[0].k} if self.radar_backbone is not None else set()
+        if len(ks) == 1:  # one search serves the Positional Map and the radar backbone's first level
+            neighbours = knn(xyz, offsets, ks.pop())
+        elif ks:
+            raise ValueError(f"the Positional Map and the radar backbone must search the same k neighbours, got {sorted(ks)}")
+        cyl = self.cyl_view.coordinates(xyz) if self.cyl_view is not None else None  # (N, 3)
+        return PointPlan(
+            bev=self.bev_view.pillarize(xyz, offsets),
+            cylinder=self.cyl_view.pillarize(xyz, offsets, cyl) if self.cyl_view is not None else None,
+            cylinder_coords=cyl,
+            neighbours=neighbours,
+            radar=self.radar_backbone.plan(xyz, offsets, neighbours) if self.radar_backbone is not None else None,
+            one_frame=one_frame,
+        )
+
+    def forward_planned(self, points: Tensor, offsets: Optional[Tensor], plan: PointPlan) -> ModelOutput:
+        """The network on points inside the BEV grid and their :meth:`plan`.
+
+        Args:
+            points: (N, C) float points inside the BEV grid, the model's columns (x, y, z first).
+            offsets: (B+1,) int64 frame offsets; None with a one-frame plan.
+            plan: :meth:`plan` of the points.
+        """
+        if offsets is None and not plan.one_frame:
+            raise ValueError("forward_planned: offsets are needed unless the plan is a one-frame plan")
+        xyz = points[:, :3]  # (N, 3)
+        frame_offsets = None if plan.one_frame else offsets  # what the per-frame attention reads
+        features = (points - self.feature_mean) / self.feature_std  # (N, C)
         radar = features[:, self.radar_columns]  # (N, |R|)
         # Without the multi-view ResNet the BEV canvas goes to the backbone as it is: in its layout.
-        bev = self.bev_view(xyz, features, offsets, canvas_channels_last=self.backbone.channels_last)
+        bev = self.bev_view(xyz, features, offsets, canvas_channels_last=self.backbone.channels_last, pillars=plan.bev)
         aux_logits = None
         if self.multi_view:
-            cyl = self.cyl_view(xyz, features, offsets)
+            cyl = self.cyl_view(xyz, features, offsets, pillars=plan.cylinder, coords=plan.cylinder_coords)
             m0 = torch.cat([cyl.point_features, bev.point_features], dim=1)  # (N, 128)
             if self.pos_map is not None:
                 with self._point_precision(xyz.device):
-                    pm = self.pos_map(xyz, m0.float() if self.fp32_point_ops else m0, offsets)
+                    pm = self.pos_map(xyz, m0.float() if self.fp32_point_ops else m0, frame_offsets, plan.neighbours)
                 m0, aux_logits = pm.features, pm.aux_logits  # (N, 128), (N, 2)
         else:
             m0 = pillar_to_points(bev.pillar_features, bev.pillars)  # (N, 64)
         if self.radar_backbone is not None:
             with self._point_precision(xyz.device):
-                x = self.radar_backbone(m0.float() if self.fp32_point_ops else m0, xyz, radar, offsets)  # (N, d0)
+                x = self.radar_backbone(m0.float() if self.fp32_point_ops else m0, xyz, radar, frame_offsets, plan.radar)  # (N, d0)
         else:
             x = m0  # (N, d0)
         low = autocast_dtype(xyz.device)
@@ -198,6 +266,8 @@ class MVFAN(nn.Module):
         if self.radar_assisted:
             pillar_r = scatter_max(radar, bev.pillars.point_pillar, bev.pillars.num_pillars)  # (P, |R|)
             radar_map = PillarCanvas(pillar_r, bev.pillars, self.backbone.channels_last)  # (B, |R|, nx, ny) as its pillars
+        if self.dense_canvas:
+            canvas, radar_map = canvas.dense(), None if radar_map is None else radar_map.dense()
         maps = self.backbone(canvas, radar_map, concat=False)  # 3 x (B, 128, nx/2, ny/2), the 384-channel map in parts
         head = self.head(maps)
         feature = maps[0]

@@ -286,16 +286,32 @@ class ViewEncoder(nn.Module):
         self.pfn = PillarFeatureNet(decorated_channels(num_point_features, view, self.pfn_z_centre), pfn_channels,
                                     norm=pfn_norm, max_points_per_pillar=max_points_per_pillar)
         self.resnet = MultiScaleResNet(pfn_channels, resnet_channels, resnet_strides, out_channels) if use_resnet else None
+        self.dense_canvas = False  # see MVFAN.dense_canvas
 
-    def forward(self, xyz: Tensor, features: Tensor, offsets: Tensor, canvas_channels_last: Optional[bool] = None) -> ViewFeatures:
+    @torch.no_grad()
+    def pillarize(self, xyz: Tensor, offsets: Tensor, coords: Optional[Tensor] = None) -> Pillars:
+        """The pillars of this view for (N, 3) positions (x, y, z) in frames ``offsets`` (``coords``:
+        the view's coordinates of the points if already computed, see :meth:`coordinates`)."""
+        coords = self.coordinates(xyz) if coords is None else coords  # (N, 3)
+        return pillarize(coords, offsets, self.grid, max_points_per_pillar=self.max_points_per_pillar)
+
+    def coordinates(self, xyz: Tensor) -> Tensor:
+        """(N, 3) coordinates of the points on this view's grid: xyz itself (BEV) or (rho, phi, z)."""
+        return xyz if self.view == "bev" else cylinder_coords(xyz)
+
+    def forward(self, xyz: Tensor, features: Tensor, offsets: Tensor, canvas_channels_last: Optional[bool] = None,
+                pillars: Optional[Pillars] = None, coords: Optional[Tensor] = None) -> ViewFeatures:
         """Encode the packed points of B frames.
 
         Args:
             xyz: (N, 3) float positions (x, y, z), radar frame, metres.
             features: (N, C) float raw point features, C = ``num_point_features``.
-            offsets: (B+1,) int64 frame offsets (empty frames allowed).
+            offsets: (B+1,) int64 frame offsets (empty frames allowed); not used when ``pillars`` is given.
             canvas_channels_last: lay the canvas out channels_last (default: as the ResNet runs;
                 without a ResNet the caller says, for the network that reads the canvas).
+            pillars: :meth:`pillarize` of the points computed beforehand, or None to compute it here.
+            coords: :meth:`coordinates` of the points computed beforehand (the cylinder view's
+                rho, phi, z; an exported graph takes them as an input), or None.
 
         Returns:
             :class:`ViewFeatures`; ``point_features`` is (N, out_channels).
@@ -304,12 +320,14 @@ class ViewEncoder(nn.Module):
             raise ValueError(f"xyz must be (N, 3), got {tuple(xyz.shape)}")
         if features.shape != (xyz.shape[0], self.num_point_features):
             raise ValueError(f"features must be ({xyz.shape[0]}, {self.num_point_features}), got {tuple(features.shape)}")
+        if self.view == "cylinder" and coords is None:
+            coords = cylinder_coords(xyz)  # (N, 3)
+        if pillars is None:
+            pillars = self.pillarize(xyz, offsets, coords)
         if self.view == "bev":
-            pillars = pillarize(xyz, offsets, self.grid, max_points_per_pillar=self.max_points_per_pillar)
             decorated = decorate_bev(xyz, features, pillars, z_centre=self.pfn_z_centre)  # (N, C + 5 or 6)
         else:
-            cyl = cylinder_coords(xyz)  # (N, 3)
-            pillars = pillarize(cyl, offsets, self.grid, max_points_per_pillar=self.max_points_per_pillar)
+            cyl = coords  # (N, 3)
             decorated = decorate_cylinder(xyz, cyl, features, pillars)  # (N, C + 8)
         pillar_features = self.pfn(decorated, pillars)  # (N, C') -> (P, pfn)
         channels_last = self.resnet.uses_channels_last(xyz.device) if self.resnet is not None else bool(canvas_channels_last)
@@ -317,6 +335,7 @@ class ViewEncoder(nn.Module):
         if self.resnet is None:
             pillar_out = pillar_features  # (P, pfn)
         else:
-            pillar_out = self.resnet.at_pillars(canvas, pillars)  # (B, pfn, H, W) -> (P, out)
+            # dense_canvas (mvfan.deploy): the ResNet's first convolution runs on the dense canvas.
+            pillar_out = self.resnet.at_pillars(canvas.dense() if self.dense_canvas else canvas, pillars)  # (B, pfn, H, W) -> (P, out)
         point_features = pillar_to_points(pillar_out, pillars)  # (P, out) -> (N, out)
         return ViewFeatures(point_features=point_features, pillar_features=pillar_features, pillars=pillars, canvas=canvas)

@@ -41,7 +41,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from mvfan.ops.pillarize import Pillars, pillar_centres
-from mvfan.ops.scatter import scatter_max, scatter_mean
+from mvfan.ops.scatter import scatter_max, scatter_mean, segment_counts
 
 VIEWS = ("bev", "cylinder")
 _EXTRA_CHANNELS = {"bev": 3 + 2, "cylinder": 3 + 3 + 2}
@@ -124,13 +124,20 @@ class PillarFeatureNet(nn.Module):
         """
         if decorated.dim() != 2 or decorated.shape[1] != self.in_channels:
             raise ValueError(f"PillarFeatureNet expects (N, {self.in_channels}) decorated points, got {tuple(decorated.shape)}")
-        keep = pillars.point_keep  # (N,) bool
+        keep = pillars.kept_rows  # (K,) rows of the kept points
         kept_pillar = pillars.point_pillar[keep]  # (K,)
         if self.norm == "points":
             x = self.layer(decorated[keep])  # (K, C_in) -> (K, C_out)
             return scatter_max(x, kept_pillar, pillars.num_pillars)  # (K, C_out) -> (P, C_out)
         x = self.layer.linear(decorated[keep])  # (K, C_in) -> (K, C_out)
         k, p = x.shape[0], pillars.num_pillars
+        if not self.training:
+            # Evaluation: BatchNorm is per-row, so the empty slots' row can always be appended (a pillar
+            # without empty slots ignores it); no branch on the count (an exported graph has none).
+            y = F.relu(self.layer.norm(torch.cat([x, x.new_zeros(1, x.shape[1])])))  # (K + 1, C_out)
+            pooled = scatter_max(y[:k], kept_pillar, p)  # (K, C_out) -> (P, C_out)
+            short = (segment_counts(kept_pillar, p) < self.max_points_per_pillar).unsqueeze(1)  # (P, 1)
+            return torch.where(short, torch.maximum(pooled, y[k]), pooled)  # (P, C_out)
         empty = p * self.max_points_per_pillar - k  # zero slots of the padded tensor
         if empty < 0:
             raise ValueError(f"PillarFeatureNet: {k} kept points in {p} pillars exceed max_points_per_pillar "
@@ -147,7 +154,7 @@ class PillarFeatureNet(nn.Module):
         pooled = scatter_max(y[:k], kept_pillar, p)  # (K, C_out) -> (P, C_out)
         if not empty:
             return pooled
-        count = torch.bincount(kept_pillar, minlength=p)  # (P,)
+        count = segment_counts(kept_pillar, p)  # (P,)
         short = (count < self.max_points_per_pillar).unsqueeze(1)  # (P, 1) pillars with empty slots
         return torch.where(short, torch.maximum(pooled, y[k]), pooled)  # (P, C_out)
 
@@ -175,7 +182,7 @@ def _weighted_batch_norm(norm: nn.BatchNorm1d, x: Tensor, weight: Tensor, n: int
 
 def _pillar_mean(values: Tensor, pillars: Pillars) -> Tensor:
     """(N, D) per-point mean of ``values`` over the kept points of the point's pillar."""
-    keep = pillars.point_keep
+    keep = pillars.kept_rows  # (K,)
     mean = scatter_mean(values[keep], pillars.point_pillar[keep], pillars.num_pillars)  # (P, D)
     return mean[pillars.point_pillar]  # (P, D) -> (N, D)
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Optional, Union
+from typing import Optional, Tuple, Union
 
 import torch
 import torch.nn.functional as F
@@ -27,29 +27,40 @@ from mvfan.model.pfn import LinearBNReLU
 from mvfan.ops.knn import knn, knn_centres
 
 GEOMETRY_CHANNELS = 7
+# (idx, valid) of :func:`mvfan.ops.knn.knn`: (N, k) int64 and (N, k) bool.
+Neighbours = Tuple[Tensor, Tensor]
 
 
-def local_geometry(xyz: Tensor, offsets: Tensor, k: int) -> Tensor:
+def local_geometry(xyz: Tensor, offsets: Tensor, k: int, neighbours: Optional[Neighbours] = None) -> Tensor:
     """Local geometry of every point: ``[c, p - c, |p - c|]``.
 
     Args:
         xyz: (N, 3) float positions p.
         offsets: (B+1,) int64 frame offsets; neighbours come from the same frame only.
         k: neighbours, the point itself included; a frame with fewer than k points uses all of them.
+        neighbours: ``knn(xyz, offsets, k)`` computed beforehand (a :class:`mvfan.model.plan.PointPlan`),
+            or None to search here.
 
     Returns:
         (N, 7) float, dtype of ``xyz``: the kNN centre c (3), p - c (3), the Euclidean norm |p - c| (1).
     """
     if xyz.dim() != 2 or xyz.shape[1] != 3:
         raise ValueError(f"xyz must be (N, 3), got {tuple(xyz.shape)}")
-    idx, valid = knn(xyz, offsets, k)  # (N, k), (N, k)
+    idx, valid = knn(xyz, offsets, k) if neighbours is None else neighbours  # (N, k), (N, k)
     centre = knn_centres(xyz, idx, valid).to(xyz.dtype)  # (N, 3)
     rel = xyz - centre  # (N, 3)
     dist = rel.square().sum(dim=1, keepdim=True).sqrt()  # (N, 1)
     return torch.cat([centre, rel, dist], dim=1)  # (N, 7)
 
 
-def _attention_rows(query: Tensor, key: Tensor, value: Tensor, scale: Union[float, Tensor]) -> Tensor:
+def _logsigmoid_explicit(x: Tensor) -> Tensor:
+    """``log(sigmoid(x))`` as ``min(x, 0) - log1p(exp(-|x|))``, finite for every finite x: the formula
+    of torch's own kernel, written out so that an exported graph keeps it (ONNX has no LogSigmoid,
+    and the exporter's ``Log(Sigmoid(x))`` gives -inf below x = -104)."""
+    return torch.clamp(x, max=0.0) - torch.log1p(torch.exp(-x.abs()))
+
+
+def _attention_rows(query: Tensor, key: Tensor, value: Tensor, scale: Union[float, Tensor], explicit: bool = False) -> Tensor:
     """(r, d) query rows against one frame's (n, d) keys and (n, C) values -> (r, C).
 
     ``sigmoid(x_j) / sum_k sigmoid(x_k)`` is computed as ``exp(s_j - m) / sum_k exp(s_k - m)`` with
@@ -57,7 +68,8 @@ def _attention_rows(query: Tensor, key: Tensor, value: Tensor, scale: Union[floa
     least 1. Taken literally, a row whose logits are all below about -104 gives 0 / 0 (NaN), and
     rows near that give infinite gradients; trained models on real Astyx frames reach such rows.
     """
-    s = F.logsigmoid((query @ key.transpose(0, 1)) * scale)  # (r, n), <= 0
+    x = (query @ key.transpose(0, 1)) * scale  # (r, n)
+    s = _logsigmoid_explicit(x) if explicit else F.logsigmoid(x)  # (r, n), <= 0
     w = torch.exp(s - s.amax(dim=1, keepdim=True).detach())  # (r, n) in (0, 1], 1 at each row's maximum
     acc = torch.promote_types(w.dtype, torch.float32)
     row_sum = w.sum(dim=1, keepdim=True, dtype=acc)  # (r, 1), >= 1
@@ -67,7 +79,7 @@ def _attention_rows(query: Tensor, key: Tensor, value: Tensor, scale: Union[floa
 
 
 def frame_sigmoid_attention(
-    query: Tensor, key: Tensor, value: Tensor, offsets: Tensor, block_rows: int = 1024, checkpoint_blocks: bool = False,
+    query: Tensor, key: Tensor, value: Tensor, offsets: Optional[Tensor], block_rows: int = 1024, checkpoint_blocks: bool = False,
     scale: Optional[Union[float, Tensor]] = None,
 ) -> Tensor:
     """Per frame ``rownorm(sigmoid(scale * query @ key^T)) @ value``, built ``block_rows`` rows at a time.
@@ -75,7 +87,8 @@ def frame_sigmoid_attention(
     Args:
         query, key: (N, d) float.
         value: (N, C) float.
-        offsets: (B+1,) int64 frame offsets; a row only sees the columns of its own frame.
+        offsets: (B+1,) int64 frame offsets; a row only sees the columns of its own frame. None:
+            all rows are one frame, computed as one block (``block_rows`` is not used).
         block_rows: rows of the N x N matrix materialised at once (memory ~ block_rows x N_frame).
         checkpoint_blocks: while autograd records, recompute each block in backward instead of
             keeping its (block_rows, N_frame) matrices (training memory bounded like inference).
@@ -89,6 +102,9 @@ def frame_sigmoid_attention(
         raise ValueError(f"block_rows must be >= 1, got {block_rows}")
     if scale is None:
         scale = 1.0 / math.sqrt(query.shape[1])
+    if offsets is None:
+        # One frame, one block: the form of an exported graph (mvfan.deploy), whose point count is symbolic.
+        return _attention_rows(query, key, value, scale, explicit=True)  # (N, C)
     recompute = checkpoint_blocks and torch.is_grad_enabled()
     bounds = offsets.tolist()
     blocks = []
@@ -123,9 +139,9 @@ class PositionalEncoding(nn.Module):
         self.hidden = LinearBNReLU(GEOMETRY_CHANNELS, hidden)
         self.out = nn.Linear(hidden, out_channels)
 
-    def forward(self, xyz: Tensor, offsets: Tensor) -> Tensor:
-        """(N, 3) positions and (B+1,) offsets -> (N, out_channels) encoding E."""
-        geometry = local_geometry(xyz, offsets, self.k)  # (N, 7)
+    def forward(self, xyz: Tensor, offsets: Optional[Tensor], neighbours: Optional[Neighbours] = None) -> Tensor:
+        """(N, 3) positions and (B+1,) offsets (or the kNN ``neighbours`` found beforehand) -> (N, out_channels) encoding E."""
+        geometry = local_geometry(xyz, offsets, self.k, neighbours)  # (N, 7)
         return self.out(self.hidden(geometry))  # (N, 7) -> (N, hidden) -> (N, d)
 
 
@@ -176,17 +192,19 @@ class PositionalMap(nn.Module):
         if residual:
             self.gamma = nn.Parameter(torch.zeros(()))
 
-    def forward(self, xyz: Tensor, features: Tensor, offsets: Tensor) -> PositionalMapOutput:
+    def forward(self, xyz: Tensor, features: Tensor, offsets: Optional[Tensor],
+                neighbours: Optional[Neighbours] = None) -> PositionalMapOutput:
         """Re-weight the multi-view point features.
 
         Args:
             xyz: (N, 3) float positions, radar frame.
             features: (N, feature_channels) float, concat(F_cyl, F_bev) in the caller's order.
-            offsets: (B+1,) int64 frame offsets.
+            offsets: (B+1,) int64 frame offsets; None: one frame (with ``neighbours`` given).
+            neighbours: ``knn(xyz, offsets, k)`` found beforehand, or None to search here.
         """
         if features.shape != (xyz.shape[0], self.feature_channels):
             raise ValueError(f"features must be ({xyz.shape[0]}, {self.feature_channels}), got {tuple(features.shape)}")
-        e = self.encoding(xyz, offsets)  # (N, 3) -> (N, d)
+        e = self.encoding(xyz, offsets, neighbours)  # (N, 3) -> (N, d)
         value = torch.cat([features.to(e.dtype), self.psi(e).to(e.dtype)], dim=1)  # (N, F + 2)
         query, key, scale = self.logits(self.phi(e), self.theta(e), offsets)  # (N, d), (N, d)
         mixed = frame_sigmoid_attention(query, key, value, offsets, self.block_rows, self.checkpoint_blocks, scale)  # (N, F + 2)

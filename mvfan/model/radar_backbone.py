@@ -26,7 +26,8 @@ the stacked residual sums keep their scale.
 
 from __future__ import annotations
 
-from typing import List
+from dataclasses import dataclass
+from typing import List, Optional, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -34,9 +35,28 @@ from torch import Tensor, nn
 
 from mvfan.model.attention import AttentionLogits
 from mvfan.model.pfn import LinearBNReLU, PointBatchNorm1d
-from mvfan.model.positional_map import GEOMETRY_CHANNELS, frame_sigmoid_attention, local_geometry
-from mvfan.ops.interpolate import three_nn_interpolate
+from mvfan.model.positional_map import GEOMETRY_CHANNELS, Neighbours, frame_sigmoid_attention, local_geometry
+from mvfan.ops.interpolate import interpolate_features, three_nn_weights
+from mvfan.ops.knn import knn
 from mvfan.ops.sampling import farthest_point_sample
+
+
+@dataclass(frozen=True)
+class RadarLevels:
+    """What the radar backbone computes from positions alone, for one batch (no learned weights).
+
+    Attributes:
+        neighbours: per encoder level i = 0 .. L-1, the kNN ``(idx, valid)`` of its points.
+        samples: per level i, the (N_{i+1},) rows of level i that FPS keeps for level i + 1.
+        offsets: per level i = 0 .. L, its (B+1,) frame offsets.
+        interpolation: per level i, the decoder's ``(idx, weight)`` from level i + 1 to level i
+            (:func:`mvfan.ops.interpolate.three_nn_weights`).
+    """
+
+    neighbours: Tuple[Neighbours, ...]
+    samples: Tuple[Tensor, ...]
+    offsets: Tuple[Tensor, ...]
+    interpolation: Tuple[Tuple[Tensor, Tensor], ...]
 
 
 class RadarAssistedBlock(nn.Module):
@@ -77,15 +97,19 @@ class RadarAssistedBlock(nn.Module):
         self.norm = PointBatchNorm1d(out_channels, eps=1e-3, momentum=0.01)
         self.logits = AttentionLogits(out_channels, logits)
 
-    def forward(self, features: Tensor, xyz: Tensor, radar: Tensor, offsets: Tensor) -> Tensor:
-        """(N, d_i) features M at (N, 3) positions with (N, |R|) radar features -> (N, d_{i+1})."""
+    def forward(self, features: Tensor, xyz: Tensor, radar: Tensor, offsets: Optional[Tensor],
+                neighbours: Optional[Neighbours] = None) -> Tensor:
+        """(N, d_i) features M at (N, 3) positions with (N, |R|) radar features -> (N, d_{i+1}).
+
+        ``neighbours``: the kNN of the points found beforehand (then ``offsets`` None means one frame).
+        """
         n = xyz.shape[0]
         if features.shape != (n, self.in_channels) or radar.shape != (n, self.radar_channels):
             raise ValueError(
                 f"RadarAssistedBlock expects features ({n}, {self.in_channels}) and radar ({n}, {self.radar_channels}), "
                 f"got {tuple(features.shape)} and {tuple(radar.shape)}"
             )
-        geometry = local_geometry(xyz, offsets, self.k)  # (N, 7)
+        geometry = local_geometry(xyz, offsets, self.k, neighbours)  # (N, 7)
         value = self.theta(torch.cat([radar.to(geometry.dtype), geometry], dim=1))  # (N, |R| + 7) -> (N, d)
         query = self.phi(features)  # (N, d_i) -> (N, d)
         key = self.psi(features)  # (N, d_i) -> (N, d)
@@ -137,14 +161,33 @@ class RadarFeatureBackbone(nn.Module):
         # up[i] maps level i + 1 to level i: d_{i+1} -> d_i.
         self.up = nn.ModuleList(LinearBNReLU(widths[i + 1], widths[i]) for i in range(num_blocks))
 
-    def forward(self, features: Tensor, xyz: Tensor, radar: Tensor, offsets: Tensor) -> Tensor:
+    @torch.no_grad()
+    def plan(self, xyz: Tensor, offsets: Tensor, neighbours: Optional[Neighbours] = None) -> RadarLevels:
+        """The levels of the U-Net for points at (N, 3) ``xyz`` in frames ``offsets``: kNN, FPS and
+        interpolation weights (``neighbours``: level 0's kNN if already found)."""
+        found, samples, level_offsets, interpolation = [], [], [offsets], []
+        p, off = xyz, offsets
+        for i, block in enumerate(self.blocks):
+            found.append(neighbours if i == 0 and neighbours is not None else knn(p, off, block.k))  # (N_i, k) x2
+            idx, off_next = farthest_point_sample(p, off, ratio=self.sample_ratio)  # (N_{i+1},)
+            p_next = p[idx]  # (N_{i+1}, 3)
+            interpolation.append(three_nn_weights(p, off, p_next, off_next))  # (N_i, 3) x2
+            samples.append(idx)
+            level_offsets.append(off_next)
+            p, off = p_next, off_next
+        return RadarLevels(tuple(found), tuple(samples), tuple(level_offsets), tuple(interpolation))
+
+    def forward(self, features: Tensor, xyz: Tensor, radar: Tensor, offsets: Optional[Tensor],
+                levels: Optional[RadarLevels] = None) -> Tensor:
         """Run the point U-Net.
 
         Args:
             features: (N, d_0) float M_0.
             xyz: (N, 3) float positions P_0.
             radar: (N, |R|) float radar-assisted features R_0.
-            offsets: (B+1,) int64 frame offsets (empty and one-point frames allowed).
+            offsets: (B+1,) int64 frame offsets (empty and one-point frames allowed); None: one
+                frame, with ``levels`` given (the form of an exported graph).
+            levels: :meth:`plan` of ``xyz`` computed beforehand, or None to compute it here.
 
         Returns:
             (N, d_0) float point features.
@@ -155,18 +198,20 @@ class RadarFeatureBackbone(nn.Module):
                 f"RadarFeatureBackbone expects features ({n}, {self.in_channels}), xyz ({n}, 3), radar ({n}, {self.radar_channels}); "
                 f"got {tuple(features.shape)}, {tuple(xyz.shape)}, {tuple(radar.shape)}"
             )
-        m, p, r, off = features, xyz, radar, offsets
+        if levels is None:
+            if offsets is None:
+                raise ValueError("RadarFeatureBackbone: without offsets (one frame) the levels must be given")
+            levels = self.plan(xyz, offsets)
+        m, p, r = features, xyz, radar
         skips: List[Tensor] = [m]
-        levels = [(p, off)]
-        for block in self.blocks:
-            x = block(m, p, r, off)  # (N_i, d_i) -> (N_i, d_{i+1})
-            idx, off = farthest_point_sample(p, off, ratio=self.sample_ratio)  # (N_{i+1},)
+        for i, block in enumerate(self.blocks):
+            off = None if offsets is None else levels.offsets[i]
+            x = block(m, p, r, off, levels.neighbours[i])  # (N_i, d_i) -> (N_i, d_{i+1})
+            idx = levels.samples[i]  # (N_{i+1},) FPS
             m, p, r = x[idx], p[idx], r[idx]  # (N_{i+1}, d_{i+1}), (N_{i+1}, 3), (N_{i+1}, |R|)
             skips.append(m)
-            levels.append((p, off))
         d = skips[-1]  # (N_L, d_L)
         for i in reversed(range(len(self.blocks))):
-            (p_fine, off_fine), (p_coarse, off_coarse) = levels[i], levels[i + 1]
-            up = three_nn_interpolate(p_fine, off_fine, p_coarse, off_coarse, d)  # (N_{i+1}, d_{i+1}) -> (N_i, d_{i+1})
+            up = interpolate_features(d, *levels.interpolation[i])  # (N_{i+1}, d_{i+1}) -> (N_i, d_{i+1})
             d = self.up[i](up) + skips[i]  # (N_i, d_i)
         return d

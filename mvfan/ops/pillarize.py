@@ -51,6 +51,8 @@ class Pillars:
         pillar_cell: (P, 3) int64 cell index of each pillar along the grid's three axes.
         point_keep: (N,) bool, False for the points beyond ``max_points_per_pillar`` in their
             pillar (the first points in packed order are kept).
+        kept_rows: (K,) int64, the rows where ``point_keep`` is True, ascending (indexing by it
+            rather than by the mask keeps the kept count a plain size in an exported graph).
         batch_size: B.
         grid: the grid the pillars live on.
     """
@@ -59,6 +61,7 @@ class Pillars:
     pillar_batch: Tensor
     pillar_cell: Tensor
     point_keep: Tensor
+    kept_rows: Tensor
     batch_size: int
     grid: GridSpec
 
@@ -123,11 +126,13 @@ def pillarize(coords: Tensor, offsets: Tensor, grid: GridSpec, max_points_per_pi
     rank = torch.empty_like(point_pillar)  # (N,)
     rank[order] = torch.arange(num_points, device=coords.device) - starts[point_pillar[order]]
     first = order[starts]  # (P,) the first point of each pillar
+    keep = rank < max_points_per_pillar  # (N,)
     return Pillars(
         point_pillar=point_pillar,
         pillar_batch=batch[first],  # (P,)
         pillar_cell=cell[first],  # (P, 3)
-        point_keep=rank < max_points_per_pillar,  # (N,)
+        point_keep=keep,  # (N,)
+        kept_rows=torch.nonzero(keep).view(-1),  # (K,)
         batch_size=offsets.numel() - 1,
         grid=grid,
     )

@@ -37,7 +37,9 @@ def segment_counts(index: Tensor, num_segments: int) -> Tensor:
     """
     if index.dim() != 1:
         raise ValueError(f"index must be 1-D, got shape {tuple(index.shape)}")
-    return torch.bincount(index, minlength=num_segments)[:num_segments]  # (S,)
+    # A scatter-add of ones rather than bincount: the same counts, and an operation ONNX has (mvfan.deploy).
+    ones = torch.ones_like(index)  # (N,)
+    return torch.zeros(num_segments, dtype=torch.int64, device=index.device).index_add_(0, index, ones)  # (S,)
 
 
 def scatter_max(values: Tensor, index: Tensor, num_segments: int) -> Tensor:
