@@ -47,7 +47,7 @@ def _metadata_onnx(data: bytes, source: str) -> Dict[str, str]:
 
 def _metadata_openvino(model, source: str) -> Dict[str, str]:
     info = {}
-    for key in ("mvfan.format", "mvfan.config", "mvfan.inputs", "mvfan.version", "mvfan.source", "mvfan.precision"):
+    for key in ("mvfan.format", "mvfan.config", "mvfan.inputs", "mvfan.version", "mvfan.source"):
         try:
             value = model.get_rt_info(["framework", key])
             info[key] = value.astype(str) if hasattr(value, "astype") else str(value)
@@ -80,7 +80,7 @@ class ExportedModel:
     Attributes:
         config: the resolved config stored in the file.
         backend: ``"onnxruntime"`` or ``"openvino"``.
-        precision: what the runtime computes in (``fp32``; OpenVINO also ``bf16`` or ``int8``).
+        precision: what the runtime computes in (``fp32``; OpenVINO also ``bf16``).
         source: the file.
     """
 
@@ -99,7 +99,10 @@ class ExportedModel:
         with torch.device("meta"):  # the plan and the decoding read the config, never the weights
             self.planner: MVFAN = build_model(config).eval()
         self.names = input_names(self.planner)
-        stored = json.loads(meta.get("mvfan.inputs", "null") or "null")
+        try:
+            stored = json.loads(meta.get("mvfan.inputs", "null") or "null")
+        except ValueError as err:
+            raise MvfanError(f"{source}: the stored input names (mvfan.inputs) are not JSON: {err}") from None
         if stored is not None and list(stored) != self.names:
             raise MvfanError(f"{source}: the graph takes inputs {stored}, its config's model {self.names}")
         self._head_hw = self._head_size()
@@ -131,7 +134,7 @@ class ExportedModel:
         config = _config_of(meta, source)
         if backend == "onnxruntime":
             if precision != "fp32":
-                raise MvfanError(f"ONNX Runtime runs the exported graph in fp32 here, not {precision}; use --backend openvino for bf16 or int8")
+                raise MvfanError(f"ONNX Runtime runs the exported graph in fp32 here, not {precision}; use --backend openvino for bf16")
             runner = _OrtRunner(data, threads)
         elif backend == "openvino":
             runner = _OpenVinoRunner(require("openvino").Core().read_model(data, b""), threads, precision)
@@ -150,9 +153,6 @@ class ExportedModel:
             data = path.read_bytes()
             meta = _metadata_onnx(data, str(path))
             model = core.read_model(data, b"")
-        stored = meta.get("mvfan.precision")
-        if stored == "int8" and precision == "fp32":
-            precision = "int8"
         config = _config_of(meta, str(path))
         return cls(_OpenVinoRunner(model, threads, precision), config, "openvino", precision, str(path), meta)
 
@@ -252,7 +252,7 @@ class _OrtRunner:
 
 
 class _OpenVinoRunner:
-    HINTS = {"fp32": "f32", "bf16": "bf16", "int8": "f32"}
+    HINTS = {"fp32": "f32", "bf16": "bf16"}
 
     def __init__(self, model, threads: Optional[int], precision: str) -> None:
         ov = require("openvino")
