@@ -1,6 +1,6 @@
 """Data-path benchmark: simulator throughput and loader throughput.
 
-    python benchmarks/bench_data.py [--frames 1000] [--astyx-root ../shared/datasets/astyx_hires2019]
+    python benchmarks/bench_data.py [--frames 1000] [--astyx-root ../shared/datasets/astyx_hires2019 | $MVFAN_ASTYX_ROOT]
 
 Prints wall times measured in this run; nothing is compared against stored numbers.
 """
@@ -8,6 +8,7 @@ Prints wall times measured in this run; nothing is compared against stored numbe
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import sys
 import tempfile
@@ -38,7 +39,8 @@ def time_load(ds) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--frames", type=int, default=1000)
-    parser.add_argument("--astyx-root", default=str(PROJECT.parent / "shared" / "datasets" / "astyx_hires2019"))
+    parser.add_argument("--astyx-root", default=os.environ.get("MVFAN_ASTYX_ROOT"),
+                        help="a real Astyx release to time loading too (default $MVFAN_ASTYX_ROOT; none: simulated frames only)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         for fmt, scans, frames in (("vod", 1, args.frames), ("vod", 5, args.frames // 5), ("astyx", 1, args.frames // 5)):
@@ -48,7 +50,7 @@ def main() -> None:
             ds = VodDataset(out, "train") if fmt == "vod" else AstyxDataset(out, "train")
             seconds = time_load(ds)
             print(f"  load {len(ds)} simulated frames: {seconds:.2f} s ({1000 * seconds / len(ds):.2f} ms a frame)")
-    if Path(args.astyx_root, "radar_6455").is_dir():
+    if args.astyx_root and Path(args.astyx_root, "radar_6455").is_dir():
         ds = AstyxDataset(args.astyx_root, "train")
         seconds = time_load(ds)
         print(f"load {len(ds)} real Astyx frames: {seconds:.2f} s ({1000 * seconds / len(ds):.2f} ms a frame)")

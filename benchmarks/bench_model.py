@@ -1,7 +1,7 @@
 """Parameter counts and forward latency per frame of every model variant (the model issue).
 
 Inputs: simulated VoD single-scan frames (camera-view filter and range crop as in training) and
-Astyx frames (the real release when found at ../shared/datasets/astyx_hires2019, else simulated).
+Astyx frames (the real release that $MVFAN_ASTYX_ROOT names, else simulated).
 Batch 1, eval mode, no gradients; fp32 and bf16 autocast. Latency is the forward pass alone
 (pillarization to head outputs), median over the timed frames after warm-up; decoding and NMS are
 timed separately (issue "speed" measures end to end).
@@ -12,6 +12,7 @@ timed separately (issue "speed" measures end to end).
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import tempfile
@@ -28,7 +29,8 @@ from mvfan.sim import write_dataset
 
 VOD = ["vod_pointpillars", "vod_pp_mv", "vod_pp_mv_nopm", "vod_pp_fa", "vod_mvfan_nopm", "vod_mvfan"]
 ASTYX = ["astyx_pointpillars", "astyx_mvfan"]
-REAL_ASTYX = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "astyx_hires2019"
+# The real release from $MVFAN_ASTYX_ROOT (e.g. ../shared/datasets/astyx_hires2019), else simulated frames.
+REAL_ASTYX = Path(os.environ["MVFAN_ASTYX_ROOT"]) if os.environ.get("MVFAN_ASTYX_ROOT") else None
 
 
 def frames_for(name: str, roots: dict, n: int):
@@ -68,7 +70,8 @@ def main() -> int:
     ap.add_argument("--variants", default=",".join(VOD + ASTYX))
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        roots = {"vod": Path(tmp) / "vod", "astyx": REAL_ASTYX, "astyx_real": REAL_ASTYX.is_dir()}
+        real = REAL_ASTYX is not None and REAL_ASTYX.is_dir()
+        roots = {"vod": Path(tmp) / "vod", "astyx": REAL_ASTYX if real else Path(tmp) / "astyx", "astyx_real": real}
         write_dataset("vod", roots["vod"], args.frames + args.warmup + 4, seed=0, progress=False)
         if not roots["astyx_real"]:
             roots["astyx"] = Path(tmp) / "astyx"
