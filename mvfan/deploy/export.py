@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import math
 import warnings
 from dataclasses import dataclass
@@ -147,11 +148,20 @@ def onnx_bytes(model: MVFAN, cfg: Config, *, source: str = "", check: bool = Tru
     graph = GraphModule(inner)
     probe = probe_frame(graph.model)
     inputs = graph_inputs(graph.model, probe)
+    quiet = [logging.getLogger(name) for name in ("torch.onnx", "onnx_ir", "onnxscript")]
+    levels = [log.level for log in quiet]
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the exporter's notes on unused axis names and its own deprecations
-        program = torch.onnx.export(graph, tuple(inputs.values()), dynamo=True, input_names=list(inputs),
-                                    output_names=list(OUTPUT_NAMES), dynamic_shapes=(dynamic_shapes(graph.model),),
-                                    opset_version=OPSET, verbose=False)
+        # The exporter's notes (unused axis names, torchvision ops it skips, empty attribute lists) are not the user's concern.
+        warnings.simplefilter("ignore")
+        for log in quiet:
+            log.setLevel(logging.ERROR)
+        try:
+            program = torch.onnx.export(graph, tuple(inputs.values()), dynamo=True, input_names=list(inputs),
+                                        output_names=list(OUTPUT_NAMES), dynamic_shapes=(dynamic_shapes(graph.model),),
+                                        opset_version=OPSET, verbose=False)
+        finally:
+            for log, level in zip(quiet, levels):
+                log.setLevel(level)
     proto = program.model_proto
     meta = {
         META_FORMAT: str(FORMAT_VERSION),
