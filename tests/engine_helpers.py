@@ -136,3 +136,20 @@ def tiny_checkpoint(path: Path, data_root: Path, seed: int = 0) -> Path:
     cfg = load_config("vod_mvfan", TINY + [f"data.root={data_root}"])
     torch.manual_seed(seed)
     return save_checkpoint(path, {"config": config_to_dict(cfg), "model": build_model(cfg).state_dict()})
+
+
+def randomise_bn(module, seed: int = 0):
+    """Random running statistics and affine parameters in every BatchNorm of ``module`` (seeded), so
+    that a fold or an export that mishandles one shows; returns the module."""
+    import torch
+    from torch import nn
+
+    g = torch.Generator().manual_seed(seed)
+    for m in module.modules():
+        if isinstance(m, nn.modules.batchnorm._BatchNorm):
+            n = m.num_features
+            m.running_mean.copy_(torch.rand(n, generator=g) - 0.5)
+            m.running_var.copy_(torch.rand(n, generator=g) + 0.5)
+            m.weight.data.copy_(torch.rand(n, generator=g) + 0.5)
+            m.bias.data.copy_(torch.rand(n, generator=g) - 0.5)
+    return module

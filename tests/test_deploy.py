@@ -27,6 +27,8 @@ from mvfan.model import build_model
 from mvfan.sim import write_dataset
 from mvfan.structures import PointBatch
 
+from engine_helpers import randomise_bn
+
 pytest.importorskip("onnx", reason="the deployment extra is not installed: pip install 'mvfan[deploy]'")
 pytest.importorskip("onnxruntime", reason="the deployment extra is not installed: pip install 'mvfan[deploy]'")
 pytest.importorskip("openvino", reason="the deployment extra is not installed: pip install 'mvfan[deploy]'")
@@ -48,14 +50,7 @@ def _randomised(name: str, seed: int = 0):
     cfg = load_config(name)
     torch.manual_seed(seed)
     model = build_model(cfg)
-    g = torch.Generator().manual_seed(seed)
-    for m in model.modules():
-        if isinstance(m, nn.modules.batchnorm._BatchNorm):
-            n = m.num_features
-            m.running_mean.copy_(torch.rand(n, generator=g) - 0.5)
-            m.running_var.copy_(torch.rand(n, generator=g) + 0.5)
-            m.weight.data.copy_(torch.rand(n, generator=g) + 0.5)
-            m.bias.data.copy_(torch.rand(n, generator=g) - 0.5)
+    randomise_bn(model, seed)
     nn.init.normal_(model.head.conv_cls.bias, mean=CLS_BIAS[0], std=CLS_BIAS[1])
     return model.eval(), cfg
 

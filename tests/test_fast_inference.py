@@ -23,24 +23,14 @@ from mvfan.ops.pillarize import pillarize, scatter_to_canvas
 from mvfan.sim import write_dataset
 from mvfan.structures import GridSpec
 
+from engine_helpers import randomise_bn
+
 SMALL = [
     "data.point_range_m=[0,-12.8,-3,25.6,12.8,2]", "grid.cylinder_range=[0,0,-3,36.2,pi,2]",
     "grid.cylinder_cell=[36.2,pi/320,0.2]", "grid.bev_cell_m=[0.32,0.32,5]", "model.view_channels=16", "model.pfn_channels=16",
     "model.pm_channels=8", "model.knn_k=8", "model.backbone_filters=[16,32,32]", "model.backbone_upsample_filters=[16,16,16]",
     "model.backbone_layer_nums=[1,1,1]",
 ]
-
-
-def _randomise_bn(module: nn.Module, seed: int = 0) -> nn.Module:
-    g = torch.Generator().manual_seed(seed)
-    for m in module.modules():
-        if isinstance(m, nn.modules.batchnorm._BatchNorm):
-            n = m.num_features
-            m.running_mean.copy_(torch.rand(n, generator=g) - 0.5)
-            m.running_var.copy_(torch.rand(n, generator=g) + 0.5)
-            m.weight.data.copy_(torch.rand(n, generator=g) + 0.5)
-            m.bias.data.copy_(torch.rand(n, generator=g) - 0.5)
-    return module
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +44,7 @@ def _model_and_batches(name: str, root):
     cfg = load_config(name, SMALL)
     ds = build_dataset(cfg, "train", train=False, root=str(root))
     torch.manual_seed(0)
-    model = _randomise_bn(build_model(cfg)).eval()
+    model = randomise_bn(build_model(cfg)).eval()
     # Wider head outputs than the focal prior's, so that boxes pass the score threshold.
     torch.nn.init.normal_(model.head.conv_cls.bias, mean=-2.5, std=0.5)
     return model, [collate([ds[i]]) for i in range(3)] + [collate([ds[3], ds[4], ds[5]])]
@@ -63,7 +53,7 @@ def _model_and_batches(name: str, root):
 @pytest.mark.parametrize("conv", [nn.Conv2d(5, 7, 3, stride=2, padding=1, bias=False), nn.Conv2d(5, 7, 1, bias=True),
                                   nn.ConvTranspose2d(5, 7, 2, stride=2, bias=False)])
 def test_fold_batchnorm_is_the_conv_then_bn(conv):
-    bn = _randomise_bn(nn.BatchNorm2d(7, eps=1e-3)).eval()
+    bn = randomise_bn(nn.BatchNorm2d(7, eps=1e-3)).eval()
     x = torch.randn(2, 5, 9, 8)
     torch.testing.assert_close(fold_batchnorm(conv, bn)(x), bn(conv(x)), rtol=1e-5, atol=1e-5)
     with pytest.raises(TypeError):
@@ -74,7 +64,7 @@ def test_fold_batchnorm_is_the_conv_then_bn(conv):
 def test_cropped_view_resnet_equals_dense_in_eval(strides):
     """Clusters inside the canvas, at its border and spread over it: the crop gives the dense result."""
     torch.manual_seed(1)
-    net = _randomise_bn(MultiScaleResNet(16, (16,) * len(strides), strides, 8)).eval()
+    net = randomise_bn(MultiScaleResNet(16, (16,) * len(strides), strides, 8)).eval()
     grid = GridSpec((0.0, 0.0, -1.0), (40.0, 30.0, 1.0), (0.25, 0.25, 2.0))  # 160 x 120 canvas
     xyz = torch.cat([torch.rand(40, 3) * torch.tensor([5.0, 4.0, 1.0]) + torch.tensor([17.0, 11.0, -0.5]),
                      torch.rand(30, 3) * torch.tensor([3.0, 3.0, 1.0]) + torch.tensor([0.0, 26.9, -0.5]),
