@@ -222,3 +222,18 @@ def test_a_crash_during_validation_loses_no_training_and_resume_repeats_it(vod_s
     for key, value in ref["model"].items():
         if value.is_floating_point():  # same process, so no MKL reproducibility mode: equal up to rounding
             assert torch.allclose(value, final["model"][key], atol=1e-5), key
+
+
+def test_a_run_resumed_twice_names_its_precision_once():
+    from types import SimpleNamespace
+
+    import torch
+
+    from mvfan.engine.trainer import Trainer
+
+    fake = SimpleNamespace(device=torch.device("cpu"), ctx=SimpleNamespace(is_main=False))
+    first = {"runtime": {"precision": "fp32", "precision_reason": "set explicitly", "device_type": "cpu"}}
+    precision, reason = Trainer._precision(fake, first)
+    assert (precision, reason) == ("fp32", "set explicitly when the run started")
+    again = {"runtime": {"precision": "fp32", "precision_reason": reason, "device_type": "cpu"}}
+    assert Trainer._precision(fake, again) == ("fp32", "set explicitly when the run started")

@@ -216,7 +216,9 @@ class Trainer:
         saved = (resume_state or {}).get("runtime", {})
         if saved.get("precision") and saved.get("device_type") == self.device.type:
             resolve_precision(saved["precision"], self.device, what="train.precision", warn=self.ctx.is_main)
-            return saved["precision"], f"{saved.get('precision_reason', 'chosen')} when the run started"
+            reason = saved.get("precision_reason", "chosen")
+            suffix = " when the run started"  # a run resumed twice says it once
+            return saved["precision"], reason if reason.endswith(suffix) else reason + suffix
         return resolve_precision(self.cfg.train.precision, self.device, what="train.precision", warn=self.ctx.is_main)
 
     def _kernel_plan(self, model: torch.nn.Module, resume_state: Optional[Dict[str, Any]]) -> KernelPlan:
