@@ -80,3 +80,65 @@ def test_published_pointpillars_scores_the_same_through_onnxruntime(astyx_root, 
     ref = run_mvfan("evaluate", "--checkpoint", str(ckpt), *common, timeout=900)
     got = run_mvfan("evaluate", "--checkpoint", str(onnx_path), *common, timeout=900)
     assert _ap(ref.stdout) and _ap(got.stdout) == _ap(ref.stdout), (got.stdout, ref.stdout)
+
+
+def test_int8_export_calibrates_on_training_frames_and_runs(exported, tmp_path):
+    pytest.importorskip("nncf", reason="the deployment extra is not installed: pip install 'mvfan[deploy]'")
+    import openvino as ov
+
+    from mvfan.deploy.quantize import FLOAT_PARTS
+    from mvfan.deploy.runtime import ExportedModel
+
+    work, root, ckpt, onnx_path, xml_path = exported
+    out_path = tmp_path / "tiny_int8.xml"
+    out = run_mvfan("export", str(ckpt), str(out_path), "--int8", "--calib-frames", "2", "--no-progress")
+    assert "INT8 calibration on 2 frames of train" in out.stderr, out.stderr
+    layers = int(re.search(r"(\d+) layers run in INT8", out.stderr).group(1))
+    assert layers > 0 and out_path.with_suffix(".bin").is_file()
+    # Smaller than the float32 file: the quantised weights are stored in 8 bits.
+    assert out_path.with_suffix(".bin").stat().st_size < xml_path.with_suffix(".bin").stat().st_size
+
+    model = ExportedModel.load(out_path)
+    assert model.int8 and "int8" in model.describe()
+    calibration = json.loads(model.meta["mvfan.calibration"])
+    assert calibration["split"] == "train" and calibration["frames"] == 2 and calibration["float_parts"] == list(FLOAT_PARTS)
+    # The pillar feature nets stay in floating point: no quantiser anywhere upstream of their
+    # matrix products (the points, their decorations, the weights).
+    graph = ov.Core().read_model(str(out_path))
+    assert any(op.get_type_name() == "FakeQuantize" for op in graph.get_ops())
+    pfn = [op for op in graph.get_ops() if op.get_type_name() == "MatMul" and ".pfn" in op.get_friendly_name()]
+    assert pfn
+    for op in pfn:
+        assert not _upstream_types(op) & {"FakeQuantize"}, op.get_friendly_name()
+
+    got = run_mvfan("evaluate", "--checkpoint", str(out_path), "--precision", "fp32", "--no-progress")
+    assert re.search(r"backend openvino \S+ \(int8, other layers fp32\)", got.stderr), got.stderr
+    assert "moderate" in got.stdout
+
+
+def _upstream_types(op) -> set:
+    """The operation types of every node ``op`` depends on."""
+    seen, types, stack = set(), set(), [op]
+    while stack:
+        node = stack.pop()
+        for i in range(node.get_input_size()):
+            src = node.input_value(i).get_node()
+            if src.get_name() not in seen:  # OpenVINO's unique node name (Python wrappers are made anew)
+                seen.add(src.get_name())
+                types.add(src.get_type_name())
+                stack.append(src)
+    return types
+
+
+def test_int8_clear_errors(exported, tmp_path):
+    work, root, ckpt, onnx_path, xml_path = exported
+    bad = run_mvfan("export", str(ckpt), str(tmp_path / "x.onnx"), "--int8", check=False)
+    assert bad.returncode != 0 and "--int8: writes an OpenVINO model" in bad.stderr
+    bad = run_mvfan("export", str(ckpt), str(tmp_path / "x.xml"), "--calib-split", "train", check=False)
+    assert bad.returncode != 0 and "--calib-split: only with --int8" in bad.stderr
+    bad = run_mvfan("export", str(ckpt), str(tmp_path / "x.xml"), "--int8", "--calib-frames", "0", check=False)
+    assert bad.returncode != 0 and "--calib-frames: must be >= 1" in bad.stderr
+    pytest.importorskip("nncf", reason="the deployment extra is not installed: pip install 'mvfan[deploy]'")
+    bad = run_mvfan("export", str(ckpt), str(tmp_path / "x.xml"), "--int8", "--calib-split", "val", check=False)
+    assert bad.returncode != 0 and "are in the model's validation split val" in bad.stderr, bad.stderr
+    assert not (tmp_path / "x.xml").exists()

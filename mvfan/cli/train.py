@@ -124,6 +124,14 @@ def add_export(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--format", choices=EXPORT_FORMATS, help="what to write (default: from OUT's suffix: .onnx onnx, .xml openvino, "
                    "else weights)")
     add_overwrite(p, help="replace OUT if it exists")
+    q = p.add_argument_group("INT8 (with --format openvino)", "post-training quantisation with NNCF, calibrated on training frames "
+                             "(docs/deploy.md#int8)")
+    q.add_argument("--int8", action="store_true", help="quantise the network to INT8 (weights per channel, activations per tensor)")
+    q.add_argument("--calib-split", help="split whose frames set the quantisation ranges (default: data.train_split of the "
+                   "checkpoint's config); it must not share frames with data.val_split")
+    q.add_argument("--calib-frames", type=int, default=128, help="calibration frames, spread evenly over the split (default 128)")
+    add_data_root(q, help="dataset root of the calibration frames (default: data.root of the checkpoint's config)")
+    add_no_progress(q)
     p.set_defaults(run=run_export)
 
 
@@ -143,6 +151,13 @@ def run_export(args: argparse.Namespace) -> int:
     from mvfan.reliability import Interrupted
 
     fmt = _export_format(args)
+    if args.int8 and fmt != "openvino":
+        raise MvfanError(f"--int8: writes an OpenVINO model; use --format openvino and OUT.xml (got --format {fmt})")
+    for flag, value in (("--calib-split", args.calib_split), ("--data-root", args.data_root)):
+        if value is not None and not args.int8:
+            raise MvfanError(f"{flag}: only with --int8 (the calibration frames)")
+    if args.int8 and args.calib_frames < 1:
+        raise MvfanError(f"--calib-frames: must be >= 1, got {args.calib_frames}")
     if fmt != "weights":
         return _export_graph(args, fmt)
     try:
@@ -172,6 +187,8 @@ def _export_graph(args: argparse.Namespace, fmt: str) -> int:
         if fmt == "onnx":
             out.parent.mkdir(parents=True, exist_ok=True)
             write_atomic(out, data)
+        elif args.int8:
+            _export_int8(args, model, cfg, data, out)
         else:
             export_openvino(data, out, overwrite=args.overwrite)
     except Interrupted as err:
@@ -179,6 +196,37 @@ def _export_graph(args: argparse.Namespace, fmt: str) -> int:
     except MvfanError as err:
         raise MvfanError(f"{out}: {err}") from None
     size = out.stat().st_size + (out.with_suffix(".bin").stat().st_size if fmt == "openvino" else 0)
-    print(f"mvfan export: wrote {out} ({size / 1e6:.1f} MB, {fmt}); ONNX Runtime reproduces the model on a probe frame "
+    what = f"{fmt}, int8" if args.int8 else fmt
+    checked = "the model (before quantisation)" if args.int8 else "the model"
+    print(f"mvfan export: wrote {out} ({size / 1e6:.1f} MB, {what}); ONNX Runtime reproduces {checked} on a probe frame "
           f"({agreement.describe()})")
     return 0
+
+
+def _export_int8(args: argparse.Namespace, model, cfg, onnx_data: bytes, out: Path) -> None:
+    """Quantise the exported network on calibration frames and write it as OpenVINO IR."""
+    from mvfan.data.build import build_dataset
+    from mvfan.deploy.export import save_openvino
+    from mvfan.deploy.quantize import FLOAT_PARTS, check_calibration_split, int8_openvino_model, quantized_layers
+
+    split = args.calib_split or cfg.data.train_split
+    root = args.data_root or cfg.data.root
+    try:
+        dataset = build_dataset(cfg, split, train=False, root=root)
+    except MvfanError as err:
+        raise MvfanError(f"--calib-split {split}: {err}") from None
+    if split != cfg.data.val_split:
+        try:
+            val_ids = build_dataset(cfg, cfg.data.val_split, train=False, root=root).frame_ids
+        except MvfanError:
+            val_ids = ()
+            print(f"mvfan export: note: the validation split {cfg.data.val_split} cannot be read; the calibration split "
+                  "is not checked against it", file=sys.stderr)
+    else:
+        val_ids = dataset.frame_ids
+    check_calibration_split(dataset.frame_ids, val_ids, split, cfg.data.val_split)
+    print(f"mvfan export: INT8 calibration on {min(len(dataset), args.calib_frames)} frames of {split}", file=sys.stderr)
+    quantized = int8_openvino_model(model, onnx_data, dataset, split, args.calib_frames, progress=not args.no_progress)
+    save_openvino(quantized, out, overwrite=args.overwrite)
+    print(f"mvfan export: {quantized_layers(quantized)} layers run in INT8"
+          + (f"; kept in floating point: {', '.join(FLOAT_PARTS)}" if FLOAT_PARTS else ""), file=sys.stderr)

@@ -142,6 +142,27 @@ def compare(reference: Tuple[Tensor, ...], other: Tuple[Tensor, ...], rounding: 
     return Agreement(diffs, bounds)
 
 
+NAME_SCOPES = "pkg.torch.onnx.name_scopes"
+
+
+def scoped_node_names(proto) -> None:
+    """Prefix each node's name with the module it came from (``bev_view.pfn/node_Gemm_12``), from the
+    scopes torch's exporter records in the node metadata: a profile or an NNCF ignored scope can
+    then name a part of the network. Names stay unique (the exporter's own name is kept)."""
+    for node in proto.graph.node:
+        scope = ""
+        for prop in node.metadata_props:
+            if prop.key == NAME_SCOPES:
+                try:
+                    scopes = [s for s in json.loads(prop.value.replace("'", '"')) if s.startswith("model.")]
+                except ValueError:
+                    scopes = []
+                if scopes:
+                    scope = scopes[-1][len("model."):]
+        if scope and not node.name.startswith(scope + "/"):
+            node.name = f"{scope}/{node.name}"
+
+
 def onnx_bytes(model: MVFAN, cfg: Config, *, source: str = "", check: bool = True) -> Tuple[bytes, Optional[Agreement]]:
     """The ONNX file of ``model`` (see :func:`export_onnx`) as bytes, checked unless ``check`` is False."""
     inner = getattr(model, "module", model)
@@ -163,6 +184,7 @@ def onnx_bytes(model: MVFAN, cfg: Config, *, source: str = "", check: bool = Tru
             for log, level in zip(quiet, levels):
                 log.setLevel(level)
     proto = program.model_proto
+    scoped_node_names(proto)
     meta = {
         META_FORMAT: str(FORMAT_VERSION),
         META_CONFIG: json.dumps(config_to_dict(cfg)),
@@ -220,20 +242,31 @@ def export_onnx(model: MVFAN, cfg: Config, out: Path, *, source: str = "", overw
     return out, agreement
 
 
-def export_openvino(onnx_data: bytes, out: Path, *, overwrite: bool = False) -> Path:
-    """Convert an exported ONNX model (bytes) to OpenVINO IR ``out`` (``.xml`` beside its ``.bin``),
-    the mvfan metadata carried over as the model's runtime info (``framework`` section)."""
+def openvino_model(onnx_data: bytes):
+    """The OpenVINO model of an exported ONNX model (bytes), the mvfan metadata carried over as the
+    model's runtime info (``framework`` section)."""
+    ov = require("openvino")
+    onnx = require("onnx")
+    meta = {p.key: p.value for p in onnx.load_from_string(onnx_data).metadata_props}
+    model = ov.Core().read_model(onnx_data, b"")
+    set_openvino_metadata(model, meta)
+    return model
+
+
+def set_openvino_metadata(model, meta: Dict[str, str]) -> None:
+    """Store mvfan metadata entries in an OpenVINO model's runtime info."""
+    for key, value in meta.items():
+        model.set_rt_info(value, ["framework", key])
+
+
+def save_openvino(model, out: Path, *, overwrite: bool = False) -> Path:
+    """Write OpenVINO ``model`` as IR ``out`` (``.xml`` beside its ``.bin``), the weights first."""
     ov = require("openvino")
     out = Path(out)
     if out.suffix != ".xml":
         raise MvfanError(f"{out}: an OpenVINO model is written as NAME.xml (with NAME.bin beside it)")
     if out.exists() and not overwrite:
         raise MvfanError(f"{out}: exists; pass --overwrite to replace it")
-    onnx = require("onnx")
-    meta = {p.key: p.value for p in onnx.load_from_string(onnx_data).metadata_props}
-    model = ov.Core().read_model(onnx_data, b"")
-    for key, value in meta.items():
-        model.set_rt_info(value, ["framework", key])
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.stem + ".partial.xml")
     ov.save_model(model, str(tmp), compress_to_fp16=False)
@@ -245,6 +278,17 @@ def export_openvino(onnx_data: bytes, out: Path, *, overwrite: bool = False) -> 
     tmp.unlink()
     write_atomic(out, text)
     return out
+
+
+def export_openvino(onnx_data: bytes, out: Path, *, overwrite: bool = False) -> Path:
+    """Convert an exported ONNX model (bytes) to OpenVINO IR ``out`` (``.xml`` beside its ``.bin``),
+    the mvfan metadata carried over as the model's runtime info (``framework`` section)."""
+    out = Path(out)
+    if out.suffix != ".xml":
+        raise MvfanError(f"{out}: an OpenVINO model is written as NAME.xml (with NAME.bin beside it)")
+    if out.exists() and not overwrite:
+        raise MvfanError(f"{out}: exists; pass --overwrite to replace it")
+    return save_openvino(openvino_model(onnx_data), out, overwrite=overwrite)
 
 
 def file_digest(path: Path) -> str:

@@ -16,7 +16,7 @@ no memory), so an exported model crops, plans and decodes exactly as the PyTorch
 from __future__ import annotations
 
 import json
-import os
+import time
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple, Union
 
@@ -47,7 +47,8 @@ def _metadata_onnx(data: bytes, source: str) -> Dict[str, str]:
 
 def _metadata_openvino(model, source: str) -> Dict[str, str]:
     info = {}
-    for key in ("mvfan.format", "mvfan.config", "mvfan.inputs", "mvfan.version", "mvfan.source"):
+    for key in ("mvfan.format", "mvfan.config", "mvfan.inputs", "mvfan.version", "mvfan.source", "mvfan.precision",
+                "mvfan.calibration"):
         try:
             value = model.get_rt_info(["framework", key])
             info[key] = value.astype(str) if hasattr(value, "astype") else str(value)
@@ -80,7 +81,9 @@ class ExportedModel:
     Attributes:
         config: the resolved config stored in the file.
         backend: ``"onnxruntime"`` or ``"openvino"``.
-        precision: what the runtime computes in (``fp32``; OpenVINO also ``bf16``).
+        precision: what the runtime computes its floating-point layers in (``fp32``; OpenVINO also ``bf16``).
+        int8: whether the file is an INT8 model (``mvfan export --int8``): its quantised layers run in
+            INT8, the others in ``precision``.
         source: the file.
     """
 
@@ -96,6 +99,8 @@ class ExportedModel:
         self.precision = precision
         self.source = source
         self.meta = meta
+        self.int8 = meta.get("mvfan.precision") == "int8"
+        self.stage_ms: Dict[str, float] = {}  # the last call's plan and network time (mvfan bench)
         with torch.device("meta"):  # the plan and the decoding read the config, never the weights
             self.planner: MVFAN = build_model(config).eval()
         self.names = input_names(self.planner)
@@ -141,6 +146,13 @@ class ExportedModel:
         else:
             raise MvfanError(f"backend must be one of {list(BACKENDS)}, got {backend!r}")
         return cls(runner, config, backend, precision, source, meta)
+
+    @classmethod
+    def from_openvino(cls, model, *, threads: Optional[int] = None, precision: str = "fp32",
+                      source: str = "<openvino model>") -> "ExportedModel":
+        """An ``openvino.Model`` held in memory (an INT8 model of :mod:`mvfan.deploy.quantize`)."""
+        meta = _metadata_openvino(model, source)
+        return cls(_OpenVinoRunner(model, threads, precision), _config_of(meta, source), "openvino", precision, source, meta)
 
     @classmethod
     def _openvino(cls, path: Path, *, threads: Optional[int], precision: str) -> "ExportedModel":
@@ -193,6 +205,8 @@ class ExportedModel:
 
     def describe(self) -> str:
         """The backend, its version and the precision, for a log line."""
+        if self.int8:
+            return f"{self.backend} {self._runner.version} (int8, other layers {self.precision})"
         return f"{self.backend} {self._runner.version} ({self.precision})"
 
     def run_graph(self, inputs: Dict[str, Tensor]) -> Tuple[Tensor, Tensor, Tensor]:
@@ -202,15 +216,22 @@ class ExportedModel:
 
     def __call__(self, points: PointBatch) -> ModelOutput:
         """The head's maps of every frame of a packed batch (one graph run per frame)."""
+        t0 = time.perf_counter()
         kept = self.planner._kept_points(points.to("cpu"))
         heads: List[Tuple[Tensor, Tensor, Tensor]] = []
         bounds = kept.offsets.tolist()
+        plan_s = network_s = 0.0
         for b in range(kept.batch_size):
             frame = kept.points[bounds[b] : bounds[b + 1]]
             offsets = torch.tensor([0, frame.shape[0]], dtype=torch.int64)
             frame_batch = PointBatch(frame, offsets, kept.feature_names)
             plan = self.planner.plan(frame_batch, one_frame=True)
-            heads.append(self.run_graph(plan_inputs(self.planner, frame, plan)))
+            inputs = plan_inputs(self.planner, frame, plan)
+            t1 = time.perf_counter()
+            heads.append(self.run_graph(inputs))
+            network_s += time.perf_counter() - t1
+        plan_s = time.perf_counter() - t0 - network_s
+        self.stage_ms = {"plan": plan_s * 1e3, "network": network_s * 1e3}
         cls_logits, box_deltas, dir_logits = (torch.cat([h[i] for h in heads], dim=0) for i in range(3))
         anchors, anchor_classes = self.planner._anchors(self._head_hw, torch.device("cpu"))
         layout = (self._head_hw[0], self._head_hw[1], self.planner.anchor_generator.num_anchors_per_location)
