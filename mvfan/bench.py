@@ -28,6 +28,15 @@ every anchor above a zero threshold, bounds that cost).
 5k, 10k; drawn from the Astyx frames' in-range points with 5 cm jitter), to check that the
 N x N maps of the Positional Map and the Radar Assisted Blocks stay bounded.
 
+``--backends`` (default ``torch``) adds the exported runtimes: ``onnxruntime`` (fp32) and
+``openvino`` (fp32, bf16, and int8: NNCF post-training quantisation calibrated on the input's first
+:data:`INT8_CALIBRATION_FRAMES` frames, its floating-point layers at ``auto``). Each runs the
+model's network exported in memory (:mod:`mvfan.deploy`) in its own worker, alternated with the
+others; its stages are ``preprocess``, ``plan`` (range crop, pillars, kNN, FPS), ``network`` (the
+graph), ``other`` (anchors) and ``decode``. A figure's key is its precision for torch (``bf16``) and
+``BACKEND-PRECISION`` otherwise (``openvino-int8``); its ``backend`` names the runtime, its version
+and precision.
+
 By default the optimised inference path runs (:func:`mvfan.engine.fast_inference.optimize_for_inference`,
 what ``mvfan predict`` and ``mvfan evaluate`` use); ``--reference`` times the plain model.
 """
@@ -50,9 +59,14 @@ from mvfan.errors import MvfanError
 
 INPUTS = ("vod_1scan", "vod_5scan", "astyx")
 MODELS = ("pointpillars", "mvfan")
-PRECISIONS = ("auto", "fp32", "bf16")
+PRECISIONS = ("auto", "fp32", "bf16", "int8")
 ROUNDS = 5
-STAGES = ("preprocess", "bev_view", "cyl_view", "positional_map", "radar_backbone", "bev_backbone", "head", "other", "decode")
+BACKENDS = ("torch", "onnxruntime", "openvino")
+# What each backend runs in: torch and OpenVINO fp32 / bf16 (auto: bf16 where native), ONNX Runtime
+# fp32, OpenVINO also int8 (calibrated on the input's first frames; the other layers as auto).
+BACKEND_PRECISIONS = {"torch": ("fp32", "bf16"), "onnxruntime": ("fp32",), "openvino": ("fp32", "bf16", "int8")}
+INT8_CALIBRATION_FRAMES = 8
+STAGES = ("preprocess", "plan", "network", "bev_view", "cyl_view", "positional_map", "radar_backbone", "bev_backbone", "head", "other", "decode")
 _HOOKED = {"bev_view": "bev_view", "cyl_view": "cyl_view", "pos_map": "positional_map", "radar_backbone": "radar_backbone",
            "backbone": "bev_backbone", "head": "head"}
 SCALING_POINTS = (250, 1000, 2000, 5000, 10000)
@@ -177,7 +191,11 @@ class _Worker:
         torch.manual_seed(0)
         model = build_model(cfg).to(device).eval()
         self.kernels = "reference model, default layout"
-        if job["reference"]:
+        self.exported = job.get("backend", "torch") != "torch"
+        if self.exported:
+            self.net = self.inner = _exported(model, cfg, self.dataset, job)
+            self.kernels = f"exported graph, {self.net.describe()}"
+        elif job["reference"]:
             self.net, self.inner = model, model
         else:
             self.net = optimize_for_inference(model, job["precision"], device=device)
@@ -216,8 +234,9 @@ class _Worker:
                 self.net.decode(output, batch.frame_ids)
                 self.sync()
                 t3 = time.perf_counter()
-                row = {"preprocess": (t1 - t0) * 1e3, **self.timer.ms, "decode": (t3 - t2) * 1e3}
-                row["other"] = (t2 - t1) * 1e3 - sum(self.timer.ms.values())
+                stages = dict(self.net.stage_ms) if self.exported else self.timer.ms
+                row = {"preprocess": (t1 - t0) * 1e3, **stages, "decode": (t3 - t2) * 1e3}
+                row["other"] = (t2 - t1) * 1e3 - sum(stages.values())
                 row["total"] = (t3 - t0) * 1e3
                 rows.append(row)
                 points.append(frame.points.shape[0])
@@ -240,8 +259,29 @@ class _Worker:
             self.sync()
             decode_full = (time.perf_counter() - t) * 1e3
             self.inner.decode_kwargs = saved
+        backend = self.net.describe() if self.exported else f"torch {torch.__version__} ({self.job['precision']})"
         return {"peak_mem_mb": _peak_memory_mb(self.device), "decode_full_ms": decode_full, "threads": torch.get_num_threads(),
-                "kernels": self.kernels, "machine": describe(self.device).as_dict()}
+                "kernels": self.kernels, "machine": describe(self.device).as_dict(), "backend": backend}
+
+
+def _exported(model, cfg, dataset, job: Dict[str, Any]):
+    """``model`` exported in memory and run by the job's backend and precision (an ExportedModel)."""
+    from mvfan.deploy.export import onnx_bytes
+    from mvfan.deploy.runtime import ExportedModel
+
+    data, _ = onnx_bytes(model, cfg, source=f"bench {job['model']}", check=False)
+    threads = int(job["threads"]) if job.get("threads") else None
+    if job["precision"] == "int8":
+        from mvfan.deploy.quantize import int8_openvino_model
+
+        quantized = int8_openvino_model(model, data, dataset, job["split"], INT8_CALIBRATION_FRAMES, progress=False)
+        return ExportedModel.from_openvino(quantized, threads=threads, precision=job["float_precision"], source="bench int8")
+    return ExportedModel.from_bytes(data, job["backend"], threads=threads, precision=job["precision"], source=f"bench {job['model']}")
+
+
+def variant_name(backend: str, precision: str) -> str:
+    """The key of a figure: the precision for torch (``bf16``), ``BACKEND-PRECISION`` otherwise."""
+    return precision if backend == "torch" else f"{backend}-{precision}"
 
 
 def _figures(job: Dict[str, Any], rows: List[Dict[str, float]], points: List[int], final: Dict[str, Any]) -> Dict[str, Any]:
@@ -251,19 +291,26 @@ def _figures(job: Dict[str, Any], rows: List[Dict[str, float]], points: List[int
         "median_ms": statistics.median(totals), "p90_ms": _percentile(totals, 0.9), "peak_mem_mb": final["peak_mem_mb"],
         "stages_ms": stages, "decode_full_ms": final["decode_full_ms"], "points_mean": statistics.mean(points),
         "frames": len(rows), "threads": final["threads"], "precision_reason": job["precision_reason"], "kernels": final["kernels"],
+        "backend": final["backend"], "precision": job["precision"],
     }
 
 
 def serve(job: Dict[str, Any]) -> None:
     """Worker loop: build and warm up, then time ``N`` frames for each line ``N`` on stdin (one JSON line
     back each); ``end`` prints the final record and returns."""
+    # The replies get standard output to themselves: what libraries print (NNCF's log, a runtime's
+    # notes, from Python or C) goes to standard error, the worker's log.
+    replies = os.fdopen(os.dup(sys.stdout.fileno()), "w", buffering=1)
+    sys.stdout.flush()
+    os.dup2(sys.stderr.fileno(), sys.stdout.fileno())
+    sys.stdout = sys.stderr
     worker = _Worker(job)
-    print(json.dumps({"ready": True}), flush=True)
+    print(json.dumps({"ready": True}), file=replies, flush=True)
     for line in sys.stdin:
         if line.strip() == "end":
             break
-        print(json.dumps(worker.frames(int(line))), flush=True)
-    print(json.dumps(worker.finish()), flush=True)
+        print(json.dumps(worker.frames(int(line))), file=replies, flush=True)
+    print(json.dumps(worker.finish()), file=replies, flush=True)
 
 
 def _percentile(sorted_values: Sequence[float], q: float) -> float:
@@ -278,9 +325,10 @@ class _WorkerProcess:
 
     def __init__(self, job: Dict[str, Any], log_dir: Path) -> None:
         self.job = job
-        self.name = f"{job['input']} / {job['model']} / {job['precision']}"
+        self.name = f"{job['input']} / {job['model']} / {variant_name(job.get('backend', 'torch'), job['precision'])}"
         self.errors = open(log_dir / f"worker_{len(list(log_dir.iterdir()))}.log", "w+")
-        if not job["reference"]:
+        self.proc = None
+        if not job["reference"] and job.get("backend", "torch") == "torch":
             # The layout probe (mvfan.engine.kernels) of a machine's first run goes into the cache in a
             # process of its own, so that the worker's peak memory is the inference's alone.
             planned = subprocess.run([sys.executable, "-m", "mvfan.bench", "--plan", json.dumps(job)], stdout=subprocess.DEVNULL,
@@ -357,7 +405,8 @@ def _run_group(jobs: List[Dict[str, Any]], frames: int, log_dir: Path) -> List[D
 class BenchOptions:
     inputs: Sequence[str] = INPUTS
     models: Sequence[str] = MODELS
-    precisions: Sequence[str] = PRECISIONS
+    precisions: Sequence[str] = ("auto",)
+    backends: Sequence[str] = ("torch",)
     frames: int = 30
     warmup: int = 5
     astyx_root: Optional[str] = None
@@ -398,8 +447,40 @@ def resolve_precisions(names: Sequence[str], device: str) -> Dict[str, str]:
 
     out: Dict[str, str] = {}
     for name in names:
+        if name == "int8":
+            out.setdefault("int8", "set explicitly (OpenVINO, NNCF post-training quantisation)")
+            continue
         precision, why = resolve_precision(name, torch.device(device), what="--precisions")
         out.setdefault(precision, why)
+    return out
+
+
+def variants(backends: Sequence[str], names: Sequence[str], device: str) -> List[Dict[str, str]]:
+    """The (backend, precision, why) runs to time: each backend with each requested precision it
+    runs (:data:`BACKEND_PRECISIONS`; ``auto`` is this machine's choice where the backend runs it,
+    else fp32); an error when a backend runs none of them."""
+    resolved = resolve_precisions(names, device)
+    auto = resolve_precisions(["auto"], device) if "auto" in names else {}
+    out = []
+    for backend in backends:
+        if backend != "torch" and device != "cpu":
+            raise MvfanError(f"bench: --backends {backend} runs on the CPU; drop --device {device}")
+        runs: Dict[str, str] = {}
+        for name in names:
+            if name == "auto":
+                precision, why = next(iter(auto.items()))
+                if precision not in BACKEND_PRECISIONS[backend]:
+                    precision, why = "fp32", f"auto: {backend} runs fp32"
+                runs.setdefault(precision, why)
+            else:
+                precision = resolve_precisions([name], device)
+                for p, why in precision.items():
+                    if p in BACKEND_PRECISIONS[backend]:
+                        runs.setdefault(p, why)
+        if not runs:
+            raise MvfanError(f"bench: --backends {backend} runs {', '.join(BACKEND_PRECISIONS[backend])}, none of --precisions "
+                             f"{', '.join(resolved)}")
+        out += [{"backend": backend, "precision": p, "why": why} for p, why in runs.items()]
     return out
 
 
@@ -410,9 +491,13 @@ def run_bench(opts: BenchOptions, log=print) -> Dict[str, Any]:
 
     if opts.frames < 1 or opts.warmup < 0:
         raise MvfanError(f"bench: --frames must be >= 1 and --warmup >= 0, got {opts.frames} and {opts.warmup}")
-    precisions = resolve_precisions(opts.precisions, opts.device)
-    for precision, why in precisions.items():
-        log(f"precision {precision} ({why})")
+    runs = variants(opts.backends, opts.precisions, opts.device)
+    if opts.reference and any(r["backend"] != "torch" for r in runs):
+        raise MvfanError("bench: --reference times the plain PyTorch model; not with --backends onnxruntime or openvino")
+    auto_float = next(iter(resolve_precisions(["auto"], opts.device)))
+    for run in runs:
+        log(f"precision {run['precision']} ({run['why']})" if opts.backends == ("torch",) or list(opts.backends) == ["torch"]
+            else f"{run['backend']}: precision {run['precision']} ({run['why']})")
     with tempfile.TemporaryDirectory(prefix="mvfan-bench-") as tmp:
         roots = _prepare_inputs(Path(tmp), opts)
         logs = Path(tmp) / "logs"
@@ -425,15 +510,16 @@ def run_bench(opts: BenchOptions, log=print) -> Dict[str, Any]:
         results: Dict[str, Any] = {}
         machine = None
         for first in tqdm(groups, desc="bench", unit="input", disable=not opts.progress, dynamic_ncols=True):
-            keys = [(m, p) for m in opts.models for p in precisions]
+            keys = [(m, r) for m in opts.models for r in runs]
             jobs = []
-            for model, precision in keys:
+            for model, run in keys:
                 where = dict(roots["astyx"], points=int(first), input="astyx") if opts.scaling else dict(roots[first], input=first)
                 where.pop("source")
-                jobs.append(dict(base, model=model, precision=precision, precision_reason=precisions[precision], **where))
-            for (model, precision), fig in zip(keys, _run_group(jobs, opts.frames, logs)):
+                jobs.append(dict(base, model=model, backend=run["backend"], precision=run["precision"],
+                                 float_precision=auto_float, precision_reason=run["why"], **where))
+            for (model, run), fig in zip(keys, _run_group(jobs, opts.frames, logs)):
                 machine = fig.pop("machine")
-                results.setdefault(first, {}).setdefault(model, {})[precision] = fig
+                results.setdefault(first, {}).setdefault(model, {})[variant_name(run["backend"], run["precision"])] = fig
         out: Dict[str, Any] = {"machine": machine}
         out.update({"scaling": results} if opts.scaling else results)
         return out
@@ -467,9 +553,14 @@ def format_results(results: Dict[str, Any]) -> str:
         from mvfan.engine.machine import MachineInfo
 
         lines.append(f"machine: {MachineInfo(**results['machine']).line()}")
-    kernels = sorted({(model, f["kernels"]) for models in table.values() for model, per in models.items() for f in per.values()})
+    kernels = sorted({(model, f["kernels"]) for models in table.values() for model, per in models.items() for f in per.values()
+                      if f.get("backend", "torch").startswith("torch")})
     lines += [f"layout of {model}: {k}" for model, k in kernels]
-    head = f"{'points' if scaling else 'input':<10}{'model':<14}{'prec':<6}{'pts':>7}{'median':>9}{'p90':>9}{'FPS':>7}{'peak MB':>9}  stages (median ms)"
+    backends = sorted({f["backend"] for models in table.values() for per in models.values() for f in per.values() if "backend" in f})
+    if backends:
+        lines.append("backends: " + "; ".join(backends))
+    width = max([6] + [len(p) + 1 for models in table.values() for per in models.values() for p in per])
+    head = f"{'points' if scaling else 'input':<10}{'model':<14}{'prec':<{width}}{'pts':>7}{'median':>9}{'p90':>9}{'FPS':>7}{'peak MB':>9}  stages (median ms)"
     lines.append(head)
     for name, models in table.items():
         for model, precisions in models.items():
@@ -477,7 +568,7 @@ def format_results(results: Dict[str, Any]) -> str:
                 fps = 1e3 / f["median_ms"]
                 mem = f"{f['peak_mem_mb']:.0f}" if f["peak_mem_mb"] is not None else "n/a"
                 stages = " ".join(f"{k}={v:.1f}" for k, v in f["stages_ms"].items())
-                lines.append(f"{name:<10}{model:<14}{precision:<6}{f['points_mean']:>7.0f}{f['median_ms']:>9.1f}{f['p90_ms']:>9.1f}"
+                lines.append(f"{name:<10}{model:<14}{precision:<{width}}{f['points_mean']:>7.0f}{f['median_ms']:>9.1f}{f['p90_ms']:>9.1f}"
                              f"{fps:>7.1f}{mem:>9}  {stages} | decode_full={f['decode_full_ms']:.1f}")
     if not scaling:
         r = ratios(results)

@@ -89,3 +89,31 @@ def test_bench_auto_precision_follows_the_machine_and_is_named(tmp_path):
                            "--frames", "1", "--warmup", "0", "--no-progress"], capture_output=True, text=True, timeout=600, env=env)
     assert proc.returncode == 0, proc.stderr
     assert "machine: " in proc.stdout and "no native bf16" in proc.stdout and "fp32" in proc.stdout
+
+
+def test_bench_alternates_backends_and_names_each():
+    import pytest
+
+    for module in ("onnxruntime", "openvino", "nncf"):
+        pytest.importorskip(module, reason="the deployment extra is not installed: pip install 'mvfan[deploy]'")
+    proc = _bench("--inputs", "vod_1scan", "--models", "pointpillars", "--backends", "torch,onnxruntime,openvino",
+                  "--precisions", "fp32,int8", "--frames", "2", "--warmup", "1", "--threads", "1", "--json")
+    assert proc.returncode == 0, proc.stderr
+    figs = json.loads(proc.stdout)["vod_1scan"]["pointpillars"]
+    assert list(figs) == ["fp32", "onnxruntime-fp32", "openvino-fp32", "openvino-int8"]
+    assert figs["fp32"]["backend"].startswith("torch ") and figs["fp32"]["backend"].endswith("(fp32)")
+    assert figs["onnxruntime-fp32"]["backend"].startswith("onnxruntime ") and figs["onnxruntime-fp32"]["backend"].endswith("(fp32)")
+    assert figs["openvino-int8"]["backend"].startswith("openvino ") and "(int8, other layers" in figs["openvino-int8"]["backend"]
+    for name in ("onnxruntime-fp32", "openvino-fp32", "openvino-int8"):
+        fig = figs[name]
+        assert {"preprocess", "plan", "network", "decode"} <= set(fig["stages_ms"]) and fig["frames"] == 2
+        assert 0 < fig["median_ms"] <= fig["p90_ms"]
+        assert 0.5 * fig["median_ms"] < sum(fig["stages_ms"].values()) < 1.5 * fig["p90_ms"]
+    assert "bev_backbone" in figs["fp32"]["stages_ms"]
+
+
+def test_bench_says_which_precisions_a_backend_runs():
+    proc = _bench("--inputs", "vod_1scan", "--backends", "onnxruntime", "--precisions", "bf16")
+    assert proc.returncode == 2 and "--backends onnxruntime runs fp32, none of --precisions bf16" in proc.stderr, proc.stderr
+    proc = _bench("--inputs", "vod_1scan", "--backends", "tensorrt")
+    assert proc.returncode == 2 and "--backends" in proc.stderr and "openvino" in proc.stderr, proc.stderr

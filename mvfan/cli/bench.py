@@ -15,9 +15,11 @@ End-to-end inference latency per frame (pre-processing, network, decoding and NM
 PointPillars and MVFAN on VoD single-scan, VoD 5-scan and Astyx inputs, at the precision this
 machine computes fastest (auto; or fp32, bf16): median and p90 over the timed frames after
 warm-up, a per-stage breakdown, peak memory, and the MVFAN / PointPillars ratio of the same run.
-Each configuration runs in its own process; the processes of one input time their frames in
-alternating blocks, so that machine noise hits both models alike. The output names the machine
-(CPU, instruction sets, precision). VoD inputs are simulated; Astyx inputs are the frames of
+--backends adds ONNX Runtime and OpenVINO (the network exported in memory; OpenVINO also int8,
+NNCF-quantised on the input's first frames). Each configuration runs in its own process; the
+processes of one input time their frames in alternating blocks, so that machine noise hits every
+model and backend alike. The output names the machine (CPU, instruction sets, precision) and each
+backend with its version and precision. VoD inputs are simulated; Astyx inputs are the frames of
 the release that --astyx-root or the environment variable MVFAN_ASTYX_ROOT names (a simulated
 one, `mvfan simulate --format astyx`, works too). --scaling times Astyx-like frames of 250 to
 10k points instead, drawn from that release.
@@ -25,14 +27,19 @@ one, `mvfan simulate --format astyx`, works too). --scaling times Astyx-like fra
 
 
 def add_bench(sub: argparse._SubParsersAction) -> None:
-    from mvfan.bench import INPUTS, MODELS, PRECISIONS, SCALING_POINTS
+    from mvfan.bench import BACKEND_PRECISIONS, BACKENDS, INPUTS, MODELS, PRECISIONS, SCALING_POINTS
 
     p = sub.add_parser("bench", help="inference latency per frame of PointPillars and MVFAN (median, p90, stages, memory)",
                        description=BENCH_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--inputs", default=",".join(INPUTS), help=f"comma-separated inputs (default {','.join(INPUTS)})")
     p.add_argument("--models", default=",".join(MODELS), help=f"comma-separated models (default {','.join(MODELS)})")
     p.add_argument("--precisions", default="auto", help=f"comma-separated precisions of {','.join(PRECISIONS)} (default auto: bf16 "
-                   "where this machine computes it natively, else fp32)")
+                   "where this machine computes it natively, else fp32); each backend runs those it has: "
+                   + "; ".join(f"{b} {'/'.join(ps)}" for b, ps in BACKEND_PRECISIONS.items())
+                   + " (int8: calibrated with NNCF on the input's first frames, the other layers at auto)")
+    p.add_argument("--backends", default="torch", help=f"comma-separated runtimes of {','.join(BACKENDS)} (default torch); "
+                   "onnxruntime and openvino run the network exported in memory (docs/deploy.md; pip install 'mvfan[deploy]'), "
+                   "alternated with the others like the models")
     p.add_argument("--frames", type=int, default=30, help="timed frames per configuration (default 30)")
     p.add_argument("--warmup", type=int, default=5, help="untimed frames first (default 5)")
     p.add_argument("--astyx-root", help="the Astyx HiRes2019 release, for the astyx input and --scaling (default: $MVFAN_ASTYX_ROOT)")
@@ -53,7 +60,7 @@ def add_bench(sub: argparse._SubParsersAction) -> None:
 def run_bench(args: argparse.Namespace) -> int:
     import sys
 
-    from mvfan.bench import INPUTS, MODELS, PRECISIONS, BenchOptions, format_results, run_bench as bench, split_names
+    from mvfan.bench import BACKENDS, INPUTS, MODELS, PRECISIONS, BenchOptions, format_results, run_bench as bench, split_names
 
     try:
         points = [int(t) for t in args.points.split(",") if t.strip()]
@@ -65,6 +72,7 @@ def run_bench(args: argparse.Namespace) -> int:
         raise MvfanError(f"--device: expected cpu or cuda[:N], got {args.device!r}")
     opts = BenchOptions(
         inputs=split_names(args.inputs, INPUTS, "inputs"), models=split_names(args.models, MODELS, "models"),
+        backends=split_names(args.backends, BACKENDS, "backends"),
         precisions=split_names(args.precisions, PRECISIONS, "precisions"), frames=args.frames, warmup=args.warmup,
         astyx_root=args.astyx_root, astyx_split=args.astyx_split, reference=args.reference, threads=args.threads,
         retain_memory=not args.default_malloc,
