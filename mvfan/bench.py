@@ -496,7 +496,7 @@ def run_bench(opts: BenchOptions, log=print) -> Dict[str, Any]:
         raise MvfanError("bench: --reference times the plain PyTorch model; not with --backends onnxruntime or openvino")
     auto_float = next(iter(resolve_precisions(["auto"], opts.device)))
     for run in runs:
-        log(f"precision {run['precision']} ({run['why']})" if opts.backends == ("torch",) or list(opts.backends) == ["torch"]
+        log(f"precision {run['precision']} ({run['why']})" if list(opts.backends) == ["torch"]
             else f"{run['backend']}: precision {run['precision']} ({run['why']})")
     with tempfile.TemporaryDirectory(prefix="mvfan-bench-") as tmp:
         roots = _prepare_inputs(Path(tmp), opts)

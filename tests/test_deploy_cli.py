@@ -142,3 +142,18 @@ def test_int8_clear_errors(exported, tmp_path):
     bad = run_mvfan("export", str(ckpt), str(tmp_path / "x.xml"), "--int8", "--calib-split", "val", check=False)
     assert bad.returncode != 0 and "are in the model's validation split val" in bad.stderr, bad.stderr
     assert not (tmp_path / "x.xml").exists()
+
+
+def test_calibration_frames_are_spread_and_kept_off_the_validation_split():
+    from mvfan.deploy.quantize import calibration_indices, check_calibration_split
+    from mvfan.errors import MvfanError
+
+    assert calibration_indices(10, 3) == [0, 4, 9]  # the first, the middle and the last
+    assert calibration_indices(4, 128) == [0, 1, 2, 3]
+    picked = calibration_indices(353, 128)
+    assert len(picked) == 128 and picked[0] == 0 and picked[-1] == 352 and picked == sorted(set(picked))
+    with pytest.raises(MvfanError, match="--calib-frames: must be >= 1"):
+        calibration_indices(10, 0)
+    check_calibration_split(["000001", "000002"], ["000003"], "dev_train", "dev_val")
+    with pytest.raises(MvfanError, match=r"1 of its frames \(e.g. 000002\) are in the model's validation split dev_val"):
+        check_calibration_split(["000001", "000002"], ["000002", "000003"], "train", "dev_val")

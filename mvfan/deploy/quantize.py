@@ -31,7 +31,12 @@ ACTIVATION_RANGES = "MEAN_QUANTILE"  # NNCF's range estimator for activations (q
 META_CALIBRATION = "mvfan.calibration"
 
 # Module-path patterns (regular expressions over node names) kept in floating point by default.
-FLOAT_PARTS: Sequence[str] = (r".*\.pfn.*",)
+FLOAT_PARTS: Sequence[str] = (
+    r".*\.pfn.*",  # the pillar feature nets: their inputs mix metres, m/s and RCS on one scale
+    # the view ResNets' upsampling at the pillars (a product with the transposed convolutions'
+    # flattened weights, which NNCF cannot assign a channel axis; (P, C) x (C, out * s * s), cheap)
+    r"(bev|cyl)_view/node_matmul_\d+.*",
+)
 
 
 @dataclass(frozen=True)
