@@ -35,15 +35,16 @@ from typing import Dict, List, Optional, Sequence
 import numpy as np
 import torch
 
-from mvfan.data.build import build_dataset
 from mvfan.data.collate import collate
+from mvfan.datasets import DATASETS
+from mvfan.datasets.build import build_dataset
+from mvfan.datasets.evaluate import evaluate_detections
 from mvfan.engine.checkpoint import load_model
 from mvfan.engine.diagnostics import attention_statistics, recording
 from mvfan.engine.fast_inference import optimize_for_inference
 from mvfan.engine.precision import autocast
 from mvfan.errors import MvfanError
-from mvfan.eval.protocol import HEADLINE_METRIC, metric_at
-from mvfan.eval.run import evaluate_detections
+from mvfan.eval.protocol import metric_at
 from mvfan.model.detector import foreground_mask
 from mvfan.ops.iou import bev_iou, boxes3d_iou, boxes3d_iou_pairwise
 from mvfan.structures import PointBatch
@@ -167,7 +168,7 @@ def diagnose(checkpoint: str, data_root: Optional[str], split: str, batch_size: 
         precision = cfg.train.precision if cfg.train.precision in ("fp32", "bf16") else "fp32"
     ds = build_dataset(cfg, split, train=False, root=data_root)
     net = optimize_for_inference(model, precision, device=dev)
-    headline = HEADLINE_METRIC[cfg.data.dataset]
+    headline = DATASETS[cfg.data.dataset].headline_metric
     base = run_pass(net, ds, precision, dev, batch_size, collect=True)
     names = list(cfg.data.point_features)
     fg = base["fg"]

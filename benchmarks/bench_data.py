@@ -15,8 +15,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from mvfan.data.astyx import AstyxDataset
-from mvfan.data.vod import VodDataset
+from mvfan.datasets.astyx.loader import AstyxDataset
+from mvfan.datasets.vod.loader import VodDataset
 
 PROJECT = Path(__file__).resolve().parents[1]
 

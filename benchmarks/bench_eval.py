@@ -20,11 +20,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mvfan.data.vod import VodDataset
+from mvfan.datasets.evaluate import evaluate_prediction_dir, load_ground_truth
+from mvfan.datasets.vod.detection_files import read_kitti_dir, write_vod_detection_file
+from mvfan.datasets.vod.loader import VodDataset
+from mvfan.datasets.vod.protocol import evaluate_vod
 from mvfan.eval.boxes import EvalBoxes
-from mvfan.eval.detection_files import read_kitti_dir, write_vod_detection_file
-from mvfan.eval.run import evaluate_prediction_dir, load_ground_truth
-from mvfan.eval.vod import evaluate_vod
 from mvfan.sim import write_dataset
 from mvfan.structures import Boxes3D, Detections
 

@@ -22,8 +22,8 @@ from pathlib import Path
 import torch
 
 from mvfan.config import load_config
-from mvfan.data.build import build_dataset
 from mvfan.data.collate import collate
+from mvfan.datasets.build import build_dataset
 from mvfan.model import build_model
 from mvfan.sim import write_dataset
 

@@ -31,8 +31,8 @@ from typing import Dict, List
 import torch
 
 from mvfan.config import load_config
-from mvfan.data.build import build_dataset
 from mvfan.data.collate import collate
+from mvfan.datasets.build import build_dataset
 from mvfan.engine.kernels import KERNEL_SETTINGS
 from mvfan.engine.machine import describe
 from mvfan.engine.memory import retain_freed_memory

@@ -41,8 +41,8 @@ def main(argv=None) -> int:
         p.error("give --astyx-root or set MVFAN_ASTYX_ROOT")
     torch.set_num_threads(args.threads)
 
-    from mvfan.data.build import build_dataset
     from mvfan.data.collate import collate
+    from mvfan.datasets.build import build_dataset
     from mvfan.deploy.export import onnx_bytes
     from mvfan.deploy.runtime import ExportedModel
     from mvfan.engine.checkpoint import load_model

@@ -108,8 +108,8 @@ def worker(job: Dict[str, object]) -> Dict[str, object]:
     if job["threads"]:
         torch.set_num_threads(int(job["threads"]))
     from mvfan.config import load_config
-    from mvfan.data.build import build_dataset
     from mvfan.data.collate import collate
+    from mvfan.datasets.build import build_dataset
     from mvfan.model import build_model
 
     cfg = load_config(str(job["config"]))

@@ -128,7 +128,7 @@ def main(argv=None) -> int:
     if not args.data_root:
         ap.error("--data-root is required")
 
-    from mvfan.eval.run import evaluate_prediction_dir
+    from mvfan.datasets.evaluate import evaluate_prediction_dir
 
     ours = {v: evaluate_prediction_dir("vod", args.data_root, args.pred_dir, split=args.split, protocol=v).metrics for v in VARIANTS}
     labels = Path(args.data_root) / "training" / "label_2"

@@ -49,6 +49,7 @@ from typing import Any, Dict, List, Optional, Sequence
 from mvfan.errors import MvfanError
 
 INPUTS = ("vod_1scan", "vod_5scan", "astyx")
+INPUT_DATASET = {"vod_1scan": "vod", "vod_5scan": "vod", "astyx": "astyx"}  # whose built-in model configs time each input
 MODELS = ("pointpillars", "mvfan")
 PRECISIONS = ("auto", "fp32", "bf16")
 ROUNDS = 5
@@ -59,7 +60,7 @@ SCALING_POINTS = (250, 1000, 2000, 5000, 10000)
 
 
 def config_name(input_name: str, model: str) -> str:
-    return f"{'astyx' if input_name == 'astyx' else 'vod'}_{model}"
+    return f"{INPUT_DATASET[input_name]}_{model}"
 
 
 def split_names(text: str, allowed: Sequence[str], what: str) -> List[str]:
@@ -157,9 +158,9 @@ class _Worker:
         import torch
 
         from mvfan.config import load_config
-        from mvfan.data.build import build_dataset
-        from mvfan.model import build_model
+        from mvfan.datasets.build import build_dataset
         from mvfan.engine.fast_inference import optimize_for_inference
+        from mvfan.model import build_model
 
         if job["retain_memory"]:
             from mvfan.engine.memory import retain_freed_memory

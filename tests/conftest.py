@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from mvfan.data.kitti_format import format_vod_calib
-from mvfan.data.vod import VOD_REFERENCE_CALIB
+from mvfan.datasets.vod.loader import VOD_REFERENCE_CALIB
 
 PROJECT = Path(__file__).resolve().parents[1]
 ASTYX_ROOT = PROJECT.parent / "shared" / "datasets" / "astyx_hires2019"

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mvfan.data.astyx import (
+from mvfan.datasets.astyx.loader import (
     AstyxDataset, astyx_split_file, builtin_split_names, quaternion_to_yaw, read_astyx_calibration, read_astyx_points,
 )
 from mvfan.errors import DataFormatError

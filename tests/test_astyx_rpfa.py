@@ -9,13 +9,13 @@ import math
 import numpy as np
 import pytest
 
-from mvfan.data.astyx import AstyxCalibration, AstyxObject, quaternion_to_matrix, quaternion_to_yaw
-from mvfan.eval.astyx import astyx_eval_boxes, evaluate_astyx
-from mvfan.eval.astyx_rpfa import (
+from mvfan.datasets.astyx.detection_files import ScoredAstyxObject, yaw_to_quaternion
+from mvfan.datasets.astyx.loader import AstyxCalibration, AstyxObject, quaternion_to_matrix, quaternion_to_yaw
+from mvfan.datasets.astyx.protocol import astyx_eval_boxes, evaluate_astyx
+from mvfan.datasets.astyx.rpfa import (
     PIPELINE, RpfaGeometry, camera_rotation_y, evaluate_astyx_rpfa, image_boxes, rpfa_eval_boxes, rpfa_flags,
 )
 from mvfan.eval.boxes import compute_overlaps
-from mvfan.eval.detection_files import ScoredAstyxObject, yaw_to_quaternion
 
 K = np.array([[1000.0, 0.0, 960.0], [0.0, 1000.0, 600.0], [0.0, 0.0, 1.0]])
 L, W, H = 4.0, 2.0, 1.5  # length, width, height of the hand-made boxes

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from mvfan.data.astyx import AstyxDataset
-from mvfan.data.vod import VodDataset
+from mvfan.datasets.astyx.loader import AstyxDataset
+from mvfan.datasets.vod.loader import VodDataset
 from mvfan.errors import DataFormatError
 from mvfan.sim import write_dataset
 

@@ -21,8 +21,8 @@ import torch
 from torch import nn
 
 from mvfan.config import builtin_config_names, load_config
-from mvfan.data.build import build_dataset
 from mvfan.data.collate import collate
+from mvfan.datasets.build import build_dataset
 from mvfan.model import build_model
 from mvfan.sim import write_dataset
 from mvfan.structures import PointBatch

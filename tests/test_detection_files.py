@@ -10,14 +10,12 @@ import numpy as np
 import pytest
 import torch
 
-from mvfan.data.astyx import AstyxDataset, quaternion_to_yaw
 from mvfan.data.kitti_format import camera_box_corners, camera_to_radar_boxes, objects_to_arrays, project_boxes_2d
-from mvfan.data.vod import VOD_DETECTION_CLASSES, VOD_IMAGE_SIZE, VOD_REFERENCE_CALIB, VodDataset
+from mvfan.datasets.astyx.detection_files import read_astyx_dir, write_astyx_detection_file, write_astyx_detections, yaw_to_quaternion
+from mvfan.datasets.astyx.loader import AstyxDataset, quaternion_to_yaw
+from mvfan.datasets.vod.detection_files import read_kitti_dir, write_vod_detection_file, write_vod_detections
+from mvfan.datasets.vod.loader import VOD_DETECTION_CLASSES, VOD_IMAGE_SIZE, VOD_REFERENCE_CALIB, VodDataset
 from mvfan.errors import DataFormatError, MvfanError
-from mvfan.eval.detection_files import (
-    read_astyx_dir, read_kitti_dir, write_astyx_detection_file, write_astyx_detections, write_vod_detection_file,
-    write_vod_detections, yaw_to_quaternion,
-)
 from mvfan.sim import write_dataset
 from mvfan.sim.dataset import in_detection_view
 from mvfan.sim.detections import write_perturbed_detections

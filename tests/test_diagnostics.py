@@ -10,8 +10,8 @@ import torch
 
 from mvfan.cli import main
 from mvfan.config import load_config
-from mvfan.data.build import build_dataset
 from mvfan.data.statistics import feature_statistics
+from mvfan.datasets.build import build_dataset
 from mvfan.engine.checkpoint import load_checkpoint
 from mvfan.engine.diagnostics import attention_statistics, part_of
 from mvfan.engine.logging import read_metrics

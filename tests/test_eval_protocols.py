@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 
 from mvfan.data.kitti_format import KittiObject
+from mvfan.datasets.astyx.protocol import evaluate_astyx, astyx_flags
+from mvfan.datasets.vod.protocol import evaluate_vod, vod_flags
+from mvfan.errors import MvfanError
 from mvfan.eval.boxes import EvalBoxes
+from mvfan.eval.boxes import compute_overlaps
 from mvfan.eval.kitti_ap import evaluate_curve
 from mvfan.eval.protocol import match_input
-from mvfan.eval.boxes import compute_overlaps
-from mvfan.eval.vod import evaluate_vod, vod_flags
-from mvfan.eval.astyx import evaluate_astyx, astyx_flags
-from mvfan.errors import MvfanError
 
 SIZES = {"Car": (1.6, 1.8, 4.2), "Pedestrian": (1.7, 0.6, 0.7), "Cyclist": (1.7, 0.7, 1.8)}
 
@@ -118,7 +118,7 @@ def test_astyx_levels_are_cumulative_on_occlusion():
 
 
 def test_devkit_1_0_3_offsets_turn_detections_by_0_01_rad_and_shift_image_boxes():
-    from mvfan.eval.vod import devkit_shifted
+    from mvfan.datasets.vod.protocol import devkit_shifted
     gt = EvalBoxes.from_kitti([obj("Car", 1.0, 12.0, ry=0.3)])
     # A detection turned by -0.01 rad becomes identical to the ground truth once the devkit adds 0.01.
     dt = EvalBoxes.from_kitti([obj("Car", 1.0, 12.0, ry=0.29, score=0.9)])
@@ -138,7 +138,7 @@ def test_devkit_1_0_3_offsets_turn_detections_by_0_01_rad_and_shift_image_boxes(
 def test_the_default_has_no_offsets_and_the_1_0_3_option_has_them():
     """A pair whose 3D IoU straddles 0.5 only with the package's +0.01 rad: matched there, missed by default."""
     gt = EvalBoxes.from_kitti([obj("Car", 0.0, 10.0, ry=0.0)])
-    from mvfan.eval.vod import devkit_shifted
+    from mvfan.datasets.vod.protocol import devkit_shifted
     # Turned by -angle: the package sees -angle + 0.01. Bisect for the angle where the plain IoU falls to 0.5.
     lo, hi = 0.0, 1.0
     for _ in range(60):
@@ -152,7 +152,7 @@ def test_the_default_has_no_offsets_and_the_1_0_3_option_has_them():
 
 
 def test_protocol_names_are_checked_per_dataset():
-    from mvfan.config.protocols import resolve_protocol
+    from mvfan.config.dataset_names import resolve_protocol
     assert resolve_protocol("vod") == "vod" and resolve_protocol("astyx", "") == "astyx"
     assert resolve_protocol("vod", "vod-devkit-1.0.3") == "vod-devkit-1.0.3"
     assert resolve_protocol("astyx", "astyx-rpfa") == "astyx-rpfa"

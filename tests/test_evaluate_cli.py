@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from mvfan.cli import main
-from mvfan.eval.run import evaluate_prediction_dir
+from mvfan.datasets.evaluate import evaluate_prediction_dir
 from mvfan.sim import write_dataset
 from mvfan.sim.detections import write_perturbed_detections
 

@@ -14,8 +14,8 @@ import torch
 from torch import nn
 
 from mvfan.config import load_config
-from mvfan.data.build import build_dataset
 from mvfan.data.collate import collate
+from mvfan.datasets.build import build_dataset
 from mvfan.engine.fast_inference import InferenceModel, fold_batchnorm, optimize_for_inference
 from mvfan.model import build_model
 from mvfan.model.multiview import MultiScaleResNet

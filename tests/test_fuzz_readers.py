@@ -29,11 +29,12 @@ from hypothesis import strategies as st
 
 from conftest import ASTYX_ROOT
 from mvfan.config import Config, commented_config, dump_config, load_config
-from mvfan.data.astyx import AstyxDataset, read_astyx_calibration
 from mvfan.data.kitti_format import parse_vod_calib
-from mvfan.data.vod import VodDataset
+from mvfan.datasets.astyx.detection_files import read_astyx_dir
+from mvfan.datasets.astyx.loader import AstyxDataset, read_astyx_calibration
+from mvfan.datasets.vod.detection_files import read_kitti_dir
+from mvfan.datasets.vod.loader import VodDataset
 from mvfan.errors import ConfigError, DataFormatError
-from mvfan.eval.detection_files import read_astyx_dir, read_kitti_dir
 from mvfan.sim import write_dataset
 from mvfan.sim.detections import write_perturbed_detections
 from mvfan.structures import Frame

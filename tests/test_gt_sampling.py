@@ -11,11 +11,11 @@ import pytest
 import torch
 
 from mvfan.config import builtin_config_names, load_config
-from mvfan.data.astyx import AstyxDataset
-from mvfan.data.build import add_gt_sampling, build_checked_dataset, build_dataset
 from mvfan.data.collate import collate
 from mvfan.data.gt_sampling import GtDatabase, GtSampling, build_gt_database
 from mvfan.data.transforms import build_train_transforms
+from mvfan.datasets.astyx.loader import AstyxDataset
+from mvfan.datasets.build import add_gt_sampling, build_checked_dataset, build_dataset
 from mvfan.errors import ConfigError
 from mvfan.ops.iou import bev_iou
 from mvfan.sim import write_dataset

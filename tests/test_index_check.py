@@ -10,9 +10,10 @@ import pytest
 
 from mvfan.cli import main
 from mvfan.config import load_config
-from mvfan.data.build import build_checked_dataset
-from mvfan.data.inspect import SplitCheckError, open_dataset, summarize_split
-from mvfan.data.vod import VodDataset
+from mvfan.data.inspect import SplitCheckError, summarize_split
+from mvfan.datasets import open_dataset
+from mvfan.datasets.build import build_checked_dataset
+from mvfan.datasets.vod.loader import VodDataset
 from mvfan.engine.checkpoint import load_checkpoint
 from mvfan.errors import DataFormatError
 from mvfan.sim import write_dataset
@@ -130,7 +131,7 @@ def test_astyx_frames_with_missing_files_are_listed(tmp_path):
 
 def test_missing_frame_error_names_its_line_with_blank_lines_before(tmp_path):
     """The line of a frame with a missing file counts the split file's blank lines too."""
-    from mvfan.data.build import build_dataset
+    from mvfan.datasets.build import build_dataset
 
     write_dataset("vod", tmp_path, 5, seed=0, progress=False, val_fraction=0.0)
     split = tmp_path / "ImageSets" / "train.txt"

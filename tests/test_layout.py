@@ -24,6 +24,7 @@ LAYERS: Tuple[Tuple[str, Tuple[str, ...]], ...] = (
     ("ops/config", ("mvfan.ops", "mvfan.config")),
     ("data/model", ("mvfan.data", "mvfan.model")),
     ("eval", ("mvfan.eval",)),
+    ("datasets", ("mvfan.datasets",)),
     ("sim/viz", ("mvfan.sim", "mvfan.viz")),
     ("engine", ("mvfan.engine", "mvfan.bench", "mvfan.deploy")),
     ("cli", ("mvfan.cli", "mvfan.__main__")),
@@ -186,6 +187,70 @@ def test_the_checks_catch_an_upward_import_and_a_circle(tmp_path):
     assert "mvfan.ops.a imports mvfan.ops.b (line 2: `from mvfan.ops import b`)" in describe_circle(graph, circles[-1])
 
 
-@pytest.mark.parametrize("module,layer", [("mvfan", 0), ("mvfan.io", 0), ("mvfan.config.schema", 1), ("mvfan.eval.run", 3), ("mvfan.bench", 5), ("mvfan.cli.args", 6)])
+@pytest.mark.parametrize("module,layer", [("mvfan", 0), ("mvfan.io", 0), ("mvfan.config.schema", 1), ("mvfan.eval.kitti_ap", 3),
+                                          ("mvfan.datasets.vod.loader", 4), ("mvfan.bench", 6), ("mvfan.cli.args", 7)])
 def test_layer_of_takes_the_longest_entry(module, layer):
     assert layer_of(module) == layer
+
+
+# --------------------------------------------------------------------------- one home per dataset
+
+DATASET_NAMES = ("vod", "astyx")
+LOADER_CLASSES = ("VodDataset", "AstyxDataset")
+# Outside mvfan/datasets/ a dataset's name is data (the names of config/dataset_names.py, the built-in
+# configs, the simulator's profiles) and nothing compares against one, except where the name is
+# that of something else: the bench's input "astyx" (the real release, next to two simulated VoD
+# inputs) and the simulator report's --astyx-root (statistics of the real Astyx release).
+NOT_DATASET_BRANCHES = ("mvfan.bench", "mvfan.sim.report")
+
+
+def dataset_branches(path: Path) -> List[str]:
+    """``x == "vod"``-style comparisons (==, !=, in, not in) with a dataset name, and ``isinstance(x, VodDataset)``."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
+        if isinstance(node, ast.Compare):
+            operands = [node.left, *node.comparators]
+            names = [n.value for n in operands if isinstance(n, ast.Constant) and n.value in DATASET_NAMES]
+            names += [e.value for n in operands if isinstance(n, (ast.Tuple, ast.List, ast.Set)) for e in n.elts
+                      if isinstance(e, ast.Constant) and e.value in DATASET_NAMES]
+            if names:
+                found.append(f"{path.relative_to(PACKAGE.parent)}:{node.lineno}: compares with {names[0]!r}")
+        elif isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "isinstance" and len(node.args) == 2:
+            classes = [n.id for n in ast.walk(node.args[1]) if isinstance(n, ast.Name) and n.id in LOADER_CLASSES]
+            if classes:
+                found.append(f"{path.relative_to(PACKAGE.parent)}:{node.lineno}: isinstance(..., {classes[0]})")
+    return found
+
+
+def test_no_dataset_name_branches_outside_the_dataset_homes():
+    problems = [p for module, path in package_modules().items()
+                if not (module == "mvfan.datasets" or module.startswith("mvfan.datasets.")) and module not in NOT_DATASET_BRANCHES
+                for p in dataset_branches(path)]
+    assert not problems, ("branches on a dataset's name outside mvfan/datasets/ (ask its entry of mvfan.datasets.DATASETS "
+                          "instead, docs/layout.md):\n  " + "\n  ".join(problems))
+
+
+def test_the_branch_check_catches_a_comparison_and_an_isinstance(tmp_path):
+    path = tmp_path / "mvfan" / "m.py"
+    path.parent.mkdir()
+    path.write_text('def f(fmt, ds):\n    a = fmt == "vod"\n    b = fmt in ("astyx", "x")\n    return isinstance(ds, (int, VodDataset))\n')
+    found = [line.split(": ", 1)[1] for line in _relative(dataset_branches, path, tmp_path)]
+    assert found == ["compares with 'vod'", "compares with 'astyx'", "isinstance(..., VodDataset)"]
+
+
+def _relative(check, path: Path, root: Path) -> List[str]:
+    global PACKAGE
+    saved, PACKAGE = PACKAGE, root / "mvfan"
+    try:
+        return check(path)
+    finally:
+        PACKAGE = saved
+
+
+def test_the_dataset_table_and_the_config_names_agree():
+    from mvfan.config.dataset_names import NUM_SCANS, PROTOCOLS, TITLES
+    from mvfan.datasets import DATASETS
+
+    assert tuple(DATASETS) == tuple(PROTOCOLS) == tuple(TITLES) == tuple(NUM_SCANS)
+    for name, entry in DATASETS.items():
+        assert entry.name == name and entry.protocols == PROTOCOLS[name]

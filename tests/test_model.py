@@ -5,8 +5,8 @@ import pytest
 import torch
 
 from mvfan.config import load_config
-from mvfan.data.build import build_dataset
 from mvfan.data.collate import collate
+from mvfan.datasets.build import build_dataset
 from mvfan.errors import ConfigError
 from mvfan.model import ModelOutput, build_model
 from mvfan.model.norm import recompute_batchnorm_stats

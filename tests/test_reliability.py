@@ -17,12 +17,12 @@ from mvfan.ops.pillar_conv import PillarCanvas
 import mvfan.engine.trainer as trainer_module
 from mvfan.cli import main
 from mvfan.config import load_config
+from mvfan.datasets.evaluate import evaluate_detections
 from mvfan.engine.checkpoint import load_checkpoint, load_model
 from mvfan.engine.distributed import DistContext
 from mvfan.engine.inference import predict_dataset
 from mvfan.engine.logging import read_metrics
 from mvfan.engine.trainer import RunOptions, Trainer, prepare_run_dir
-from mvfan.eval.run import evaluate_detections
 from mvfan.sim import write_dataset
 
 from engine_helpers import TINY, set_args

@@ -21,9 +21,10 @@ from typing import List
 import pytest
 
 from mvfan.cli import main
+from mvfan.datasets.vod.detection_files import read_kitti_dir
 from mvfan.engine.checkpoint import load_checkpoint
 from mvfan.engine.logging import read_metrics
-from mvfan.eval.detection_files import INCOMPLETE, read_kitti_dir
+from mvfan.eval.detection_files import INCOMPLETE
 from mvfan.reliability import FAIL_ENV, reset_test_hooks
 from mvfan.sim import write_dataset
 

@@ -16,9 +16,10 @@ from pathlib import Path
 
 import pytest
 
+from mvfan.datasets.vod.detection_files import read_kitti_dir
 from mvfan.engine.checkpoint import load_checkpoint
 from mvfan.engine.logging import read_metrics
-from mvfan.eval.detection_files import INCOMPLETE, read_kitti_dir
+from mvfan.eval.detection_files import INCOMPLETE
 from mvfan.reliability import KILL_ENV
 from mvfan.sim import write_dataset
 

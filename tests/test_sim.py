@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from mvfan.data.astyx import read_astyx_calibration, read_astyx_objects, read_astyx_points
 from mvfan.data.kitti_format import camera_to_radar_boxes, objects_to_arrays, parse_kitti_labels, parse_vod_calib
-from mvfan.data.vod import VOD_CLASSES, VOD_FEATURES, VOD_REFERENCE_CALIB
+from mvfan.datasets.astyx.loader import read_astyx_calibration, read_astyx_objects, read_astyx_points
+from mvfan.datasets.vod.loader import VOD_CLASSES, VOD_FEATURES, VOD_REFERENCE_CALIB
 from mvfan.errors import MvfanError
 from mvfan.sim import SimFrame, simulate_frame, write_dataset
 from mvfan.sim.astyx_format import DOPPLER_STEP, fold_doppler, magnitude

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from mvfan.cli import main
-from mvfan.data.astyx import AstyxDataset
-from mvfan.data.vod import VodDataset
+from mvfan.datasets.astyx.loader import AstyxDataset
+from mvfan.datasets.vod.loader import VodDataset
 from mvfan.sim import simulate_frame, write_dataset
 
 

@@ -23,12 +23,14 @@ from hypothesis import strategies as st
 
 from conftest import write_split
 from mvfan.config import CONFIG_DIR, commented_config, config_to_dict, load_config
-from mvfan.data.astyx import AstyxDataset
-from mvfan.data.vod import VOD_DETECTION_CLASSES, VOD_REFERENCE_CALIB, VodDataset
+from mvfan.datasets.astyx.detection_files import write_astyx_detections
+from mvfan.datasets.astyx.loader import AstyxDataset
+from mvfan.datasets.vod.detection_files import read_kitti_dir, write_vod_detections
+from mvfan.datasets.vod.loader import VOD_DETECTION_CLASSES, VOD_REFERENCE_CALIB, VodDataset
 from mvfan.engine import checkpoint as ckpt
 from mvfan.engine.inference import write_detection_files
 from mvfan.errors import ConfigError, DataFormatError, MvfanError
-from mvfan.eval.detection_files import INCOMPLETE, read_kitti_dir, write_astyx_detections, write_vod_detections
+from mvfan.eval.detection_files import INCOMPLETE
 from mvfan.sim import write_dataset
 from mvfan.structures import Detections
 from mvfan.viz.figures import render_figures

@@ -11,7 +11,7 @@ from conftest import write_split, write_vod_frame
 from mvfan.data.kitti_format import (
     camera_box_corners, camera_to_radar_boxes, parse_kitti_labels, parse_vod_calib, radar_to_camera_boxes,
 )
-from mvfan.data.vod import VOD_REFERENCE_CALIB, VodDataset, camera_view_mask, resolve_vod_root
+from mvfan.datasets.vod.loader import VOD_REFERENCE_CALIB, VodDataset, camera_view_mask, resolve_vod_root
 from mvfan.errors import DataFormatError
 
 # DATASETS.md: frame 00549, first three labels, radar frame (x, y, z, l, w, h, yaw)

@@ -20,7 +20,7 @@ import pytest
 from conftest import PROJECT, write_split, write_vod_frame
 from mvfan.cli import main
 from mvfan.data.kitti_format import KittiObject, camera_box_corners, project_boxes_2d, wrap_to_pi
-from mvfan.data.vod import VOD_REFERENCE_CALIB
+from mvfan.datasets.vod.loader import VOD_REFERENCE_CALIB
 
 try:
     import numba  # noqa: F401

@@ -65,10 +65,10 @@ def test_readme_and_results_show_the_recorded_figures(name, entry):
 
 @pytest.mark.parametrize("name,entry", _models())
 def test_weights_score_on_dev_val_what_the_record_says(name, entry, astyx_root):
-    from mvfan.data.build import build_dataset
+    from mvfan.datasets.build import build_dataset
+    from mvfan.datasets.evaluate import evaluate_detections
     from mvfan.engine.inference import predict_dataset
     from mvfan.eval.protocol import metric_at
-    from mvfan.eval.run import evaluate_detections
 
     model, cfg, _ = load_model(WEIGHTS / name)
     ds = build_dataset(cfg, "dev_val", train=False, root=str(astyx_root))

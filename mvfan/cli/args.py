@@ -10,12 +10,15 @@ from __future__ import annotations
 import argparse
 from typing import Optional
 
+from mvfan.config.dataset_names import PROTOCOLS
+
 __all__ = [
     "DATASETS", "add_checkpoint_inputs", "add_data_root", "add_dataset", "add_no_progress", "add_overwrite", "add_runtime_options",
 ]
 
-# The datasets (on-disk formats and evaluation protocols) the commands read and write.
-DATASETS = ("vod", "astyx")
+# The datasets (on-disk formats and evaluation protocols) the commands read and write: the names of
+# mvfan.config.dataset_names, so that the parser is built without loading any dataset.
+DATASETS = tuple(PROTOCOLS)
 
 
 def add_dataset(p: argparse.ArgumentParser, *, required: bool = False, help: Optional[str] = None) -> None:

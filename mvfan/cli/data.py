@@ -68,7 +68,8 @@ def add_inspect(sub: argparse._SubParsersAction) -> None:
 
 def run_inspect(args: argparse.Namespace) -> int:
     from mvfan.config import load_config
-    from mvfan.data.inspect import describe_frame, format_frame, format_summary, open_dataset, summarize_split
+    from mvfan.data.inspect import describe_frame, format_frame, format_summary, summarize_split
+    from mvfan.datasets import open_dataset
 
     cfg = load_config(args.config or args.dataset)
     if cfg.data.dataset != args.dataset:

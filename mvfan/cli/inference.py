@@ -15,7 +15,7 @@ __all__ = ["add_evaluate", "add_predict", "add_visualize"]
 
 def _load(args: argparse.Namespace):
     """(model, cfg, dataset, device, precision) for an inference command."""
-    from mvfan.data.build import build_dataset
+    from mvfan.datasets.build import build_dataset
     from mvfan.engine.checkpoint import load_model
     from mvfan.engine.distributed import select_device
     from mvfan.engine.precision import check_precision, resolve_precision
@@ -142,7 +142,7 @@ def run_predict(args: argparse.Namespace) -> int:
 
 
 def add_evaluate(sub: argparse._SubParsersAction) -> None:
-    from mvfan.config.protocols import PROTOCOLS
+    from mvfan.config.dataset_names import PROTOCOLS
 
     p = sub.add_parser(
         "evaluate",
@@ -191,8 +191,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
+    from mvfan.datasets.evaluate import evaluate_prediction_dir
     from mvfan.eval.report import format_result
-    from mvfan.eval.run import evaluate_prediction_dir
 
     if bool(args.pred_dir) == bool(args.checkpoint):
         raise MvfanError("give exactly one of --pred-dir DIR (detection files) and --checkpoint CKPT")
@@ -212,9 +212,9 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 def _evaluate_checkpoint(args: argparse.Namespace):
     """The ProtocolResult of a checkpoint on a split (what `mvfan evaluate --checkpoint` prints)."""
+    from mvfan.config.dataset_names import resolve_protocol
+    from mvfan.datasets.evaluate import evaluate_detections
     from mvfan.engine.inference import predict_dataset
-    from mvfan.config.protocols import resolve_protocol
-    from mvfan.eval.run import evaluate_detections
 
     protocol = evaluate_protocol(args)
     model, cfg, dataset, device, precision = _load(args)

@@ -4,7 +4,7 @@
 * :mod:`mvfan.config.files`: config files, their ``base:`` files and comments; the built-in configs;
 * :mod:`mvfan.config.convert`: the generic conversion of YAML values to typed dataclasses;
 * :mod:`mvfan.config.load`: loading, overriding, comparing and writing configs;
-* :mod:`mvfan.config.protocols`: the evaluation protocol names each dataset accepts.
+* :mod:`mvfan.config.dataset_names`: the dataset names, with the protocols and scan counts each accepts.
 
 The names below are what the rest of the package imports from ``mvfan.config``.
 """

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from typing import Dict, Literal, Optional, Sequence, Tuple
 
 from mvfan.config.convert import FieldError
-from mvfan.config.protocols import resolve_protocol
+from mvfan.config.dataset_names import NUM_SCANS, TITLES, resolve_protocol
 from mvfan.errors import MvfanError
 from mvfan.structures import GridSpec
 
@@ -67,10 +67,13 @@ class DataConfig:
     feature_norm_from_train: Tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
-        if self.num_scans not in (1, 3, 5):
-            raise FieldError("num_scans", f"must be 1, 3 or 5, got {self.num_scans}")
-        if self.dataset == "astyx" and self.num_scans != 1:
-            raise FieldError("num_scans", f"Astyx has single scans only; must be 1, got {self.num_scans}")
+        any_dataset = sorted({n for counts in NUM_SCANS.values() for n in counts})
+        if self.num_scans not in any_dataset:
+            raise FieldError("num_scans", f"must be {_one_of(any_dataset)}, got {self.num_scans}")
+        if self.num_scans not in NUM_SCANS[self.dataset]:
+            counts = NUM_SCANS[self.dataset]
+            has = "single scans only" if counts == (1,) else f"{_one_of(counts)} scans"
+            raise FieldError("num_scans", f"{TITLES[self.dataset]} has {has}; must be {_one_of(counts)}, got {self.num_scans}")
         _check_unique("point_features", self.point_features)
         if tuple(self.point_features[:3]) != ("x", "y", "z"):
             raise FieldError("point_features", f"the first three must be x, y, z, got {list(self.point_features[:3])}")
@@ -422,6 +425,12 @@ class Config:
     def num_radar_features(self) -> int:
         """Number of radar-assisted features |R|."""
         return len(self.data.radar_features)
+
+
+def _one_of(values: Sequence[int]) -> str:
+    """``1, 3 or 5``; ``1`` for one value."""
+    values = [str(v) for v in values]
+    return values[0] if len(values) == 1 else ", ".join(values[:-1]) + " or " + values[-1]
 
 
 def _check_unique(key: str, names: Sequence[str]) -> None:

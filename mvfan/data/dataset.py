@@ -174,7 +174,10 @@ class RadarDataset(torch.utils.data.Dataset):
 
     ``dataset[i]`` loads frame i and applies the transforms with a generator seeded by
     ``(seed, epoch, i)``, so augmentations are reproducible whatever the worker layout.
+    ``dataset_name`` is the subclass's key in :data:`mvfan.datasets.DATASETS`.
     """
+
+    dataset_name: str = ""
 
     def __init__(self, frame_ids: Sequence[str], transforms: Optional[Transform] = None, seed: int = 0) -> None:
         self.frame_ids: Tuple[str, ...] = tuple(frame_ids)
@@ -195,6 +198,15 @@ class RadarDataset(torch.utils.data.Dataset):
 
     def load_frame(self, frame_id: str) -> Frame:  # pragma: no cover - abstract
         raise NotImplementedError
+
+    def load_boxes(self, frame_id: str) -> Tuple[np.ndarray, List[str]]:  # pragma: no cover - abstract
+        """((M, 7) float64 radar-frame boxes, their M class names) of a frame's labels, without reading its points."""
+        raise NotImplementedError
+
+    def view_mask(self, frame: Frame) -> Optional[np.ndarray]:
+        """(N,) bool: the points of ``frame`` the detector sees beyond the range crop; None where the
+        dataset has no such view (VoD: the camera image its configs filter to)."""
+        return None
 
     def __getitem__(self, index: int) -> Frame:
         frame = self.load_frame(self.frame_ids[index])

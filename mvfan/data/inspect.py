@@ -10,36 +10,24 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from mvfan.data.astyx import AstyxDataset
 from mvfan.data.dataset import RadarDataset, SplitIndexProblems
 from mvfan.data.transforms import points_in_range
-from mvfan.data.vod import VodDataset, camera_view_mask
 from mvfan.errors import MvfanError
 from mvfan.structures import Frame
 
 EXAMPLES = 5
 
 
-def open_dataset(dataset: str, root: str, split: str, num_scans: int = 1) -> RadarDataset:
-    """The raw loader (no filter, no crop) of a split."""
-    if dataset == "vod":
-        return VodDataset(root, split, num_scans=num_scans)
-    if dataset == "astyx":
-        if num_scans != 1:
-            raise MvfanError(f"--scans: Astyx has single scans only, got {num_scans}")
-        return AstyxDataset(root, split)
-    raise MvfanError(f"--dataset: expected 'vod' or 'astyx', got {dataset!r}")
+def detection_mask(ds: RadarDataset, frame: Frame, point_range_m: Sequence[float], camera_view: bool = True) -> np.ndarray:
+    """Points the detector sees: inside the range and inside the dataset's view (:meth:`RadarDataset.view_mask`;
+    VoD: the camera image, which its configs filter to).
 
-
-def detection_mask(ds: RadarDataset, frame: Frame, point_range_m: Sequence[float], camera_view: Optional[bool] = None) -> np.ndarray:
-    """Points the detector sees: inside the range and, for VoD, inside the camera view.
-
-    ``camera_view``: apply the camera-view filter (default: for VoD, whose configs use it); False
-    for frames a loader has filtered already.
+    ``camera_view``: False leaves the view out, for frames a loader has filtered already.
     """
     mask = points_in_range(frame.points[:, :3], point_range_m).numpy()
-    if isinstance(ds, VodDataset) if camera_view is None else camera_view:
-        mask &= camera_view_mask(frame.points[:, :3].numpy(), ds.load_calib(frame.frame_id))
+    view = ds.view_mask(frame) if camera_view else None
+    if view is not None:
+        mask &= view
     return mask
 
 
@@ -49,7 +37,7 @@ class FrameCounts(NamedTuple):
     num_boxes: int
 
 
-def frame_counts(ds: RadarDataset, frame: Frame, point_range_m: Sequence[float], camera_view: Optional[bool] = None) -> FrameCounts:
+def frame_counts(ds: RadarDataset, frame: Frame, point_range_m: Sequence[float], camera_view: bool = True) -> FrameCounts:
     """Points, points the detector sees (:func:`detection_mask`) and labelled objects of a frame."""
     return FrameCounts(frame.num_points, int(detection_mask(ds, frame, point_range_m, camera_view).sum()), len(frame.boxes))
 

@@ -63,7 +63,8 @@ def _prepare(out: Path) -> None:
 
 def run_demo(opts: DemoOptions) -> Path:
     """Run the whole demo; returns the report's path. Prints the evaluation table."""
-    from mvfan.data.build import build_dataset
+    from mvfan.datasets.build import build_dataset
+    from mvfan.datasets.evaluate import evaluate_detections
     from mvfan.engine.checkpoint import load_model
     from mvfan.engine.distributed import select_device
     from mvfan.engine.inference import predict_dataset, write_detection_files
@@ -71,7 +72,6 @@ def run_demo(opts: DemoOptions) -> Path:
     from mvfan.engine.precision import resolve_precision
     from mvfan.engine.trainer import RunOptions, train
     from mvfan.eval.report import format_result
-    from mvfan.eval.run import evaluate_detections
     from mvfan.sim import write_dataset
     from mvfan.viz.figures import pick_frames, render_figures
 

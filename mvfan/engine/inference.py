@@ -10,14 +10,13 @@ from tqdm import tqdm
 
 from mvfan.data.collate import collate
 from mvfan.data.dataset import RadarDataset
-from mvfan.data.vod import VodDataset
+from mvfan.datasets import entry_of
 from mvfan.engine.distributed import DistContext, all_gather_objects
 from mvfan.engine.fast_inference import optimize_for_inference
 from mvfan.engine.kernels import KernelPlan
 from mvfan.engine.precision import autocast
 from mvfan.engine.runtime import init_loader_worker, kill_point
 from mvfan.errors import PathLike
-from mvfan.eval.detection_files import write_astyx_detections, write_vod_detections
 from mvfan.structures import Batch, Detections
 
 __all__ = ["iter_predictions", "predict_batch", "predict_dataset", "write_detection_files"]
@@ -100,6 +99,4 @@ def write_detection_files(dataset: RadarDataset, detections: Iterable[Detections
     ``detections`` may be a stream (:func:`iter_predictions`): each file is written as its frame
     comes, and ``out_dir/INCOMPLETE`` marks the folder until the last one is written.
     """
-    if isinstance(dataset, VodDataset):
-        return write_vod_detections(out_dir, detections, dataset.load_calib, expected=len(dataset))
-    return write_astyx_detections(out_dir, detections, expected=len(dataset))
+    return entry_of(dataset).write_detections(dataset, detections, out_dir)

@@ -37,11 +37,13 @@ import torch
 from tqdm import tqdm
 
 from mvfan.config import Config, config_to_dict, dump_config
-from mvfan.data.build import build_checked_dataset, build_dataset
 from mvfan.data.collate import collate
 from mvfan.data.dataset import collect_split_problems
 from mvfan.data.gt_sampling import GtSampling
 from mvfan.data.statistics import feature_statistics
+from mvfan.datasets import DATASETS
+from mvfan.datasets.build import build_checked_dataset, build_dataset
+from mvfan.datasets.evaluate import evaluate_detections
 from mvfan.engine import checkpoint as ckpt
 from mvfan.engine.diagnostics import AttentionProbe, ParameterSnapshot, attention_modules, part_grad_norms
 from mvfan.engine.distributed import DistContext, all_gather_objects, mean_over_ranks, setup, teardown
@@ -53,8 +55,7 @@ from mvfan.engine.precision import autocast, check_precision, make_grad_scaler, 
 from mvfan.engine.runtime import NonFiniteSteps, StopFlag, deterministic_on_cpu, init_loader_worker, kill_point, snapshot_batchnorm
 from mvfan.engine.sampler import TrainBatchSampler, steps_per_epoch
 from mvfan.errors import MvfanError
-from mvfan.eval.protocol import HEADLINE_METRIC, ProtocolResult, metric_at
-from mvfan.eval.run import evaluate_detections
+from mvfan.eval.protocol import ProtocolResult, metric_at
 from mvfan.io import write_output
 from mvfan.model import build_model
 from mvfan.model.norm import recompute_batchnorm_stats
@@ -151,7 +152,7 @@ class Trainer:
         TrainBatchSampler(len(self.train_ds), t.batch_size, self.micro, seed=t.seed, epoch=0, world_size=ctx.world_size)
         planned = t.epochs * self.steps_per_epoch
         self.total_steps = min(planned, t.max_steps) if t.max_steps else planned
-        self.best_metric = t.best_metric or HEADLINE_METRIC[cfg.data.dataset]
+        self.best_metric = t.best_metric or DATASETS[cfg.data.dataset].headline_metric
 
         torch.manual_seed(t.seed)
         model = build_model(cfg).to(self.device)

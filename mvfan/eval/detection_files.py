@@ -1,49 +1,31 @@
-"""Detection files on disk: KITTI result files for View-of-Delft, ground-truth-style JSON for Astyx.
+"""What the detection files of every dataset share: one file a frame, written crash-safe, and the folder's marker.
 
-VoD / KITTI (what the official VoD devkit and OpenPCDet read): ``<out>/<frame_id>.txt``, one line
-a detection, 16 single-space-separated fields, camera frame::
-
-    type -1 -1 alpha x1 y1 x2 y2 h w l x y z rotation_y score
-
-truncation and occlusion are ``-1`` as in OpenPCDet's result files; ``(x, y, z)`` is the bottom
-centre; ``x1 y1 x2 y2`` the 8 projected corners' min/max clipped to the image. A frame without
-detections gets an empty file: the devkit takes its frame set from the files present.
-
-Astyx has no KITTI camera convention, so its detections keep the dataset's own layout
-(``groundtruth_obj3d``), radar frame, one ``<frame_id>.json`` a frame::
-
-    {"objects": [{"classname": "Car", "center3d": [x, y, z], "dimension3d": [l, w, h],
-                  "orientation_quat": [w, 0, 0, z], "score": s}, ...]}
-
-with the yaw-only quaternion ``[cos(yaw/2), 0, 0, sin(yaw/2)]``, the exact inverse of
-:func:`mvfan.data.astyx.quaternion_to_yaw`. docs/detection_files.md gives both formats field by field.
+Each dataset's own format lives in its home (:mod:`mvfan.datasets.vod.detection_files`: KITTI
+result files, camera frame; :mod:`mvfan.datasets.astyx.detection_files`: ground-truth-style JSON,
+radar frame); docs/detection_files.md gives both formats field by field. Here: frame ids that are
+safe file names, the folder of one ``<frame_id><suffix>`` a frame, the ``INCOMPLETE`` marker
+while it is written, and the look-up of a folder's files for a reader.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import json
-import math
 import os
 import time
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional, Sequence
+from typing import Callable, Dict, Iterable, Iterator, List, Optional, Sequence
 
 import numpy as np
 
-from mvfan.data.astyx import ASTYX_CLASSES, AstyxObject, json_number, parse_astyx_object, read_json
 from mvfan.data.dataset import is_frame_id
-from mvfan.data.kitti_format import DONTCARE, KittiObject, VodCalibration, parse_label_line, radar_to_camera_boxes, read_text
 from mvfan.errors import DataFormatError, MvfanError, PathLike
 from mvfan.io import write_atomic, write_output
 from mvfan.reliability import Interrupted
 from mvfan.structures import Detections
 
 __all__ = [
-    "INCOMPLETE", "ScoredAstyxObject", "astyx_detection_json", "astyx_detection_records", "check_complete", "frame_file",
-    "read_astyx_dir", "read_kitti_dir", "vod_detection_objects", "vod_detection_records", "write_astyx_detection_file", "write_astyx_detections",
-    "write_vod_detection_file", "write_vod_detections", "writing_detection_folder", "yaw_to_quaternion",
+    "INCOMPLETE", "UNKNOWN", "check_complete", "detection_boxes64", "detection_frame_paths", "detection_scores64", "frame_file",
+    "make_detection_folder", "write_detection_folder", "write_detection_text", "writing_detection_folder",
 ]
 
 UNKNOWN = -1  # truncation / occlusion of a detection: KITTI and OpenPCDet result files write -1
@@ -60,182 +42,18 @@ def frame_file(out_dir: PathLike, frame_id: str, suffix: str, what: str = "detec
     return Path(out_dir) / f"{frame_id}{suffix}"
 
 
-def _boxes64(detections: Detections) -> np.ndarray:
+def detection_boxes64(detections: Detections) -> np.ndarray:
     """(N, 7) float64 radar boxes of the detections."""
     return detections.boxes.tensor.detach().to("cpu").double().numpy().reshape(-1, 7)
 
 
-def _scores64(detections: Detections) -> List[float]:
+def detection_scores64(detections: Detections) -> List[float]:
+    """The detections' scores as Python floats (float64)."""
     return [float(s) for s in detections.scores.detach().to("cpu").double().tolist()]
 
 
-# --------------------------------------------------------------------------- VoD / KITTI
-
-
-def vod_detection_objects(detections: Detections, calib: VodCalibration) -> List[KittiObject]:
-    """The detections as KITTI camera-frame objects (truncation and occlusion -1, the score set)."""
-    names = detections.class_names
-    for name in set(names):
-        if not name or any(c.isspace() for c in name):
-            raise MvfanError(f"detections {detections.frame_id}: class name {name!r} cannot be a KITTI label type (no spaces)")
-    cam = radar_to_camera_boxes(_boxes64(detections), calib)
-    scores = _scores64(detections)
-    return [
-        KittiObject(
-            type=names[i], f2=str(UNKNOWN), occluded=UNKNOWN, alpha=float(cam.alpha[i]),
-            bbox=tuple(float(v) for v in cam.bbox[i]), h=float(cam.hwl[i, 0]), w=float(cam.hwl[i, 1]),
-            l=float(cam.hwl[i, 2]), location=tuple(float(v) for v in cam.location[i]),
-            rotation_y=float(cam.rotation_y[i]), score=scores[i],
-        )
-        for i in range(len(detections))
-    ]
-
-
-def vod_detection_records(detections: Detections, calib: VodCalibration) -> List[KittiObject]:
-    """The objects a reader gets back from this frame's KITTI file: the values as written (rounded).
-
-    Evaluating these in memory gives exactly the figures of evaluating the written files.
-    """
-    where = Path(f"<detections {detections.frame_id}.txt>")
-    return [parse_label_line(obj.format(), where, i + 1, allow_unknown_occlusion=True)
-            for i, obj in enumerate(vod_detection_objects(detections, calib))]
-
-
-def write_vod_detection_file(path: PathLike, detections: Detections, calib: VodCalibration) -> None:
-    """Write one frame's KITTI result file (empty for no detections), atomically."""
-    text = "".join(obj.format() + "\n" for obj in vod_detection_objects(detections, calib))
-    _write(Path(path), text)
-
-
-def write_vod_detections(out_dir: PathLike, detections: Iterable[Detections],
-                         calib_for: Callable[[str], VodCalibration], expected: Optional[int] = None) -> List[Path]:
-    """Write ``<out_dir>/<frame_id>.txt`` for every frame; returns the paths in input order.
-
-    ``calib_for(frame_id)`` gives the frame's calibration (e.g. ``VodDataset.load_calib``). Files of
-    other frames already in ``out_dir`` are left alone (and would join the devkit's frame set).
-    While it writes, ``out_dir/INCOMPLETE`` marks the folder (:func:`writing_detection_folder`);
-    ``expected`` (the number of frames, when known) goes into that marker.
-    """
-    return _write_all(out_dir, detections, ".txt", lambda p, d: write_vod_detection_file(p, d, calib_for(d.frame_id)), expected)
-
-
-def read_kitti_dir(directory: PathLike, frame_ids: Optional[Sequence[str]] = None,
-                   require_score: bool = True) -> Dict[str, List[KittiObject]]:
-    """Parse a folder of KITTI label / result files: ``{frame_id: objects}``.
-
-    Reads every ``*.txt`` (sorted by id) or exactly ``frame_ids`` (in that order). With
-    ``require_score`` (detection files) every line needs the 16th field and may write occlusion
-    -1; otherwise 15 or 16 fields and occlusion 0-3 (ground truth). ``DontCare`` rows are read as
-    the official code reads them (:func:`mvfan.data.kitti_format.parse_label_line`), in both. Raises DataFormatError naming
-    file, line and field; a missing folder, one without ``.txt`` files, or listed frames without a
-    file are errors too.
-    """
-    paths = _frame_paths(directory, frame_ids, ".txt", "KITTI label/detection")
-    return {frame_id: _read_kitti_file(path, require_score) for frame_id, path in paths.items()}
-
-
-def _read_kitti_file(path: Path, require_score: bool) -> List[KittiObject]:
-    objects = []
-    for number, raw in enumerate(read_text(path).splitlines(), start=1):
-        if not raw.strip():
-            continue
-        if require_score and len(raw.split()) == 15 and raw.split()[0] != DONTCARE:
-            raise DataFormatError(path, "missing the score (field 16): every detection line needs 16 fields "
-                                  "(type trunc occ alpha x1 y1 x2 y2 h w l x y z rotation_y score)", line=number, field="score")
-        objects.append(parse_label_line(raw, path, number, allow_unknown_occlusion=require_score))
-    return objects
-
-
-# --------------------------------------------------------------------------- Astyx
-
-
-@dataclasses.dataclass(frozen=True)
-class ScoredAstyxObject(AstyxObject):
-    """An Astyx object with its ``score`` (None when a ground-truth file was read without one).
-
-    In detection files ``occlusion`` is usually absent; it is then -1 (unknown), as are
-    ``label_certainty`` (None), ``measured_by`` ({}) and ``object_id`` (None).
-    """
-
-    score: Optional[float]
-
-
-def yaw_to_quaternion(yaw: float) -> List[float]:
-    """``[w, x, y, z]`` of a rotation by ``yaw`` about +z: ``quaternion_to_yaw`` gives ``yaw`` back."""
-    return [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
-
-
-def astyx_detection_json(detections: Detections) -> str:
-    """The Astyx detection file text of one frame (``{"objects": [...]}``)."""
-    names = detections.class_names
-    for name in set(names):
-        if name not in ASTYX_CLASSES:
-            raise MvfanError(f"detections {detections.frame_id}: class {name!r} is not an Astyx class ({', '.join(ASTYX_CLASSES)})")
-    objects = [
-        {"classname": names[i], "center3d": [float(v) for v in box[0:3]], "dimension3d": [float(v) for v in box[3:6]],
-         "orientation_quat": yaw_to_quaternion(float(box[6])), "score": score}
-        for i, (box, score) in enumerate(zip(_boxes64(detections), _scores64(detections)))
-    ]
-    if not objects:
-        return '{"objects": []}\n'
-    # One object a line: readable, and still one JSON document.
-    return '{"objects": [\n' + ",\n".join(json.dumps(o, sort_keys=True) for o in objects) + "\n]}\n"
-
-
-def astyx_detection_records(detections: Detections) -> List[ScoredAstyxObject]:
-    """The objects a reader gets back from this frame's Astyx JSON file (as written)."""
-    where = Path(f"<detections {detections.frame_id}.json>")
-    return [_scored_object(obj, where, i, True) for i, obj in enumerate(json.loads(astyx_detection_json(detections))["objects"])]
-
-
-def write_astyx_detection_file(path: PathLike, detections: Detections) -> None:
-    """Write one frame's Astyx detection JSON (``{"objects": []}`` for none), atomically."""
-    _write(Path(path), astyx_detection_json(detections))
-
-
-def write_astyx_detections(out_dir: PathLike, detections: Iterable[Detections], expected: Optional[int] = None) -> List[Path]:
-    """Write ``<out_dir>/<frame_id>.json`` for every frame; returns the paths in input order (marked as for VoD)."""
-    return _write_all(out_dir, detections, ".json", write_astyx_detection_file, expected)
-
-
-def read_astyx_dir(directory: PathLike, frame_ids: Optional[Sequence[str]] = None,
-                   require_score: bool = True) -> Dict[str, List[ScoredAstyxObject]]:
-    """Parse a folder of Astyx detection (or ``groundtruth_obj3d``) JSON files: ``{frame_id: objects}``.
-
-    Every ``*.json`` (sorted by id) or exactly ``frame_ids``. With ``require_score`` every object
-    needs a finite numeric ``score``. Errors are DataFormatErrors naming the file and the object.
-    """
-    paths = _frame_paths(directory, frame_ids, ".json", "Astyx detection")
-    return {frame_id: _read_astyx_file(path, require_score) for frame_id, path in paths.items()}
-
-
-def _read_astyx_file(path: Path, require_score: bool) -> List[ScoredAstyxObject]:
-    data = read_json(path)
-    if not isinstance(data, dict) or not isinstance(data.get("objects"), list):
-        raise DataFormatError(path, "expected a JSON object with an 'objects' list", field="objects")
-    return [_scored_object(obj, path, i, require_score) for i, obj in enumerate(data["objects"])]
-
-
-def _scored_object(obj: Any, path: Path, index: int, require_score: bool) -> ScoredAstyxObject:
-    where = f"objects[{index}]"
-    if not isinstance(obj, dict):
-        raise DataFormatError(path, f"{where}: expected an object, got {type(obj).__name__}")
-    # Detection files carry no occlusion: parse with a placeholder level, then mark it unknown.
-    parsed = parse_astyx_object(obj if "occlusion" in obj else {**obj, "occlusion": 0}, path, index)
-    occlusion = parsed.occlusion if "occlusion" in obj else UNKNOWN
-    score = json_number(obj.get("score"))
-    if require_score and score is None:
-        problem = "missing key 'score'" if "score" not in obj else f"expected a finite number as score, got {obj['score']!r}"[:200]
-        raise DataFormatError(path, f"{where}: {problem}", field="score")
-    values = {f.name: getattr(parsed, f.name) for f in dataclasses.fields(AstyxObject)}
-    values["occlusion"] = occlusion
-    return ScoredAstyxObject(**values, score=score)
-
-
-# --------------------------------------------------------------------------- shared
-
-
-def _write(path: Path, text: str) -> None:
+def write_detection_text(path: Path, text: str) -> None:
+    """Write one detection file, atomically (a failed write leaves no partial file)."""
     write_output(path, text, "detection file")
 
 
@@ -251,8 +69,13 @@ def make_detection_folder(out_dir: PathLike) -> Path:
     return out
 
 
-def _write_all(out_dir: PathLike, detections: Iterable[Detections], suffix: str,
-               write_one: Callable[[Path, Detections], None], expected: Optional[int] = None) -> List[Path]:
+def write_detection_folder(out_dir: PathLike, detections: Iterable[Detections], suffix: str,
+                           write_one: Callable[[Path, Detections], None], expected: Optional[int] = None) -> List[Path]:
+    """``write_one(<out_dir>/<frame_id><suffix>, detections)`` for every frame, the folder marked while it is written.
+
+    Returns the paths in input order; a frame given twice is an error. ``expected`` (the number of
+    frames, when known) goes into the marker (:func:`writing_detection_folder`).
+    """
     out = make_detection_folder(out_dir)
     paths: List[Path] = []
     seen = set()
@@ -325,7 +148,7 @@ def check_complete(directory: PathLike) -> None:
                          "the frames written so far: write the folder again (`mvfan predict ... --overwrite`)")
 
 
-def _frame_paths(directory: PathLike, frame_ids: Optional[Sequence[str]], suffix: str, what: str) -> Dict[str, Path]:
+def detection_frame_paths(directory: PathLike, frame_ids: Optional[Sequence[str]], suffix: str, what: str) -> Dict[str, Path]:
     folder = Path(directory)
     if not folder.is_dir():
         raise DataFormatError(folder, f"{what} folder not found" + (" (it is a file)" if folder.exists() else ""))

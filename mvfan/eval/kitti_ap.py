@@ -18,8 +18,11 @@ from typing import List, Optional, Sequence
 import numpy as np
 
 NUM_SAMPLE_POINTS = 41
+# kitti-object-eval-python's neighbour classes (its clean_data), kept as in the official code: ground truth
+# of the neighbour class of the evaluated one is ignored, not a false negative, and matches no false positive.
+NEIGHBOUR_CLASSES = {"car": "van", "pedestrian": "person_sitting"}
 
-__all__ = ["MatchInput", "PrecisionCurve", "evaluate_curve", "select_thresholds", "ap_r11", "ap_r40"]
+__all__ = ["NEIGHBOUR_CLASSES", "MatchInput", "PrecisionCurve", "evaluate_curve", "select_thresholds", "ap_r11", "ap_r40"]
 
 
 @dataclass(frozen=True)

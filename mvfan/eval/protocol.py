@@ -53,11 +53,6 @@ class ProtocolResult:
             raise MvfanError(f"cannot write {path}: {exc.strerror or exc}") from exc
 
 
-# The figure each dataset's papers lead with: VoD 3D mAP over the entire annotated area, Astyx Car
-# 3D AP at the moderate level (both AP|R11). Training keeps the checkpoint that maximises it.
-HEADLINE_METRIC = {"vod": "entire_area.mAP.3d.r11", "astyx": "moderate.Car.3d.r11"}
-
-
 def metric_at(metrics: Dict, path: str) -> float:
     """The value at a dotted path of an evaluation JSON (``"entire_area.mAP.3d.r11"``)."""
     node = metrics

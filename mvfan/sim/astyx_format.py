@@ -15,7 +15,7 @@ from typing import Dict, List
 
 import numpy as np
 
-from mvfan.data.astyx import quaternion_to_yaw
+from mvfan.datasets.astyx.loader import quaternion_to_yaw
 from mvfan.io import write_atomic
 from mvfan.sim.sensor import Detections
 
@@ -150,6 +150,13 @@ def calibration_json(ground_up) -> str:
 def make_astyx_folders(root: Path) -> None:
     for sub in ("radar_6455", "groundtruth_obj3d", "calibration"):
         (root / sub).mkdir(parents=True, exist_ok=True)
+
+
+def write_astyx_manifest(root: Path, frame_ids: List[str]) -> None:
+    """``dataset.json``, the release's manifest: header, generator, frames and sensors."""
+    dataset = {"header": ASTYX_HEADER, "generator": "mvfan.sim (simulated radar scenes)",
+               "frames": list(frame_ids), "sensors": ["radar_6455", "lidar_vlp16", "camera_front"]}
+    write_atomic(root / "dataset.json", json.dumps(dataset, indent=4, sort_keys=True))
 
 
 def write_astyx_frame(root: Path, frame, index: int, calibration: str) -> None:

@@ -16,12 +16,10 @@ from tqdm import tqdm
 
 from mvfan.config import load_config
 from mvfan.data.transforms import points_in_range
-from mvfan.data.vod import VOD_REFERENCE_CALIB, camera_view_mask
 from mvfan.errors import MvfanError, PathLike
 from mvfan.io import write_atomic
-from mvfan.sim import astyx_format, vod_format
 from mvfan.sim.frame import SimFrame, profile_for, simulate_frame
-from mvfan.sim.profiles import ASTYX_SENSOR
+from mvfan.sim.profiles import PROFILES
 from mvfan.sim.world import points_in_boxes
 
 MOVING_THRESHOLD_MS = 0.5
@@ -76,9 +74,10 @@ def detection_range_m(fmt: str) -> Tuple[float, ...]:
 
 def in_detection_view(fmt: str, xyz: np.ndarray) -> np.ndarray:
     """(N,) points inside the detection range of the dataset's built-in config (half-open, as the
-    range crop) and, for VoD, inside the camera image."""
+    range crop) and inside the format's camera view where it has one (VoD: the camera image)."""
     mask = points_in_range(torch.from_numpy(np.asarray(xyz, dtype=np.float64)), detection_range_m(fmt)).numpy()
-    return mask & camera_view_mask(xyz, VOD_REFERENCE_CALIB) if fmt == "vod" else mask
+    camera_view = PROFILES[fmt].camera_view
+    return mask & camera_view(xyz) if camera_view is not None else mask
 
 
 class _Stats:
@@ -95,7 +94,7 @@ class _Stats:
         self.points.append(len(pts))
         xyz = pts[:, :3]
         self.in_range += int(in_detection_view(self.fmt, xyz).sum())
-        doppler = pts[:, frame.feature_names.index("v_r_comp" if self.fmt == "vod" else "v_r")]
+        doppler = pts[:, frame.feature_names.index(PROFILES[self.fmt].moving_column)]
         self.moving += int((np.abs(doppler) > MOVING_THRESHOLD_MS).sum())
         self.classes.update(frame.class_names)
         self.objects += len(frame.class_names)
@@ -109,12 +108,11 @@ class _Stats:
         summary.points_per_frame_p5_p95 = tuple(float(v) for v in np.percentile(self.points or [0], [5, 95]))
         summary.mean_points_in_range = self.in_range / n
         r = detection_range_m(self.fmt)
+        profile = PROFILES[self.fmt]
         summary.points_in_range_definition = f"x {r[0]:g}..{r[3]:g}, y {r[1]:g}..{r[4]:g}, z {r[2]:g}..{r[5]:g} m" + (
-            " and in the camera image" if self.fmt == "vod" else "")
+            " and in the camera image" if profile.camera_view is not None else "")
         summary.moving_share = self.moving / total
-        summary.moving_share_definition = (
-            "|v_r_comp| > 0.5 m/s, ego-motion compensated" if self.fmt == "vod"
-            else "|V_r| > 0.5 m/s; Astyx V_r is relative to the moving ego vehicle, not compensated")
+        summary.moving_share_definition = profile.moving_definition
         summary.objects_per_class = dict(self.classes)
         summary.objects_with_points_share = self.hit / max(self.objects, 1)
         return summary
@@ -162,17 +160,11 @@ def _write(fmt: str, out: Path, frames: int, scans: int, seed: int, progress: bo
     _prepare(out, overwrite)
     start = time.perf_counter()
     stats, ids = _Stats(fmt), []
-    calibration = astyx_format.calibration_json(ASTYX_SENSOR.ground_up)  # the same for every frame
-    if fmt == "vod":
-        vod_format.make_vod_folders(out)
-    else:
-        astyx_format.make_astyx_folders(out)
+    profile = PROFILES[fmt]
+    profile.make_folders(out)
     for index in tqdm(range(frames), desc=f"simulate {fmt}", unit="frame", disable=not progress):
         frame = simulate_frame(fmt, index, seed, scans)
-        if fmt == "vod":
-            vod_format.write_vod_frame(out, frame)
-        else:
-            astyx_format.write_astyx_frame(out, frame, index, calibration)
+        profile.write_frame(out, frame, index)
         stats.add(frame)
         ids.append(frame.frame_id)
     n_val = int(round(frames * val_fraction))
@@ -186,7 +178,6 @@ def _write(fmt: str, out: Path, frames: int, scans: int, seed: int, progress: bo
 def _write_manifest(out: Path, summary: SimulationSummary, ids) -> None:
     info = {"generator": "mvfan.sim", "summary": asdict(summary)}
     write_atomic(out / "simulation.json", json.dumps(info, indent=2, sort_keys=True) + "\n")
-    if summary.fmt == "astyx":
-        dataset = {"header": astyx_format.ASTYX_HEADER, "generator": "mvfan.sim (simulated radar scenes)",
-                   "frames": list(ids), "sensors": ["radar_6455", "lidar_vlp16", "camera_front"]}
-        write_atomic(out / "dataset.json", json.dumps(dataset, indent=4, sort_keys=True))
+    write_manifest = PROFILES[summary.fmt].write_manifest
+    if write_manifest is not None:
+        write_manifest(out, list(ids))

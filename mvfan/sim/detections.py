@@ -4,7 +4,7 @@ Each ground-truth object of a detection class is kept with probability ``1 - mis
 jittered (centre, size, yaw); its score falls with the jitter through the 3D IoU of the jittered
 box with its ground truth, plus noise. False positives (a Poisson number a frame) are boxes of
 the detection classes at random places in the detection range, with lower scores. The files are
-written in the formats of :mod:`mvfan.eval.detection_files`; everything is seeded per frame id, so
+written in the dataset's detection-file format (its entry of :data:`mvfan.datasets.DATASETS`); everything is seeded per frame id, so
 a frame's detections do not depend on which other frames the split holds.
 """
 
@@ -14,23 +14,19 @@ import math
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import List, Optional, Sequence, Tuple
+from typing import List, Sequence, Tuple
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from mvfan.data.astyx import ASTYX_DETECTION_CLASSES, AstyxDataset, astyx_objects_to_boxes
-from mvfan.data.dataset import labels_for
-from mvfan.data.kitti_format import VodCalibration
-from mvfan.data.vod import VOD_DETECTION_CLASSES, VodDataset, vod_objects_to_radar
+from mvfan.data.dataset import RadarDataset, labels_for
+from mvfan.datasets import DATASETS
 from mvfan.errors import MvfanError, PathLike
-from mvfan.eval.detection_files import (make_detection_folder, write_astyx_detection_file, write_vod_detection_file,
-                                        writing_detection_folder)
+from mvfan.eval.detection_files import make_detection_folder, writing_detection_folder
 from mvfan.ops.iou import boxes3d_iou_pairwise
 from mvfan.sim.dataset import detection_range_m, in_detection_view
-from mvfan.sim.profiles import ASTYX_SENSOR, VOD_SENSOR
-from mvfan.sim.scenes import ASTYX_ACTORS, VOD_ACTORS
+from mvfan.sim.profiles import PROFILES
 from mvfan.structures import Boxes3D, Detections
 
 # Score model: logit = TP_LOGIT_AT_HALF + TP_LOGIT_SLOPE * (IoU3D - 0.5) + SCORE_NOISE * N(0, 1) for
@@ -71,7 +67,6 @@ class _FrameTruth:
     frame_id: str
     boxes: np.ndarray  # (M, 7) float64 radar boxes
     labels: np.ndarray  # (M,) int64 detection-class index, -1 other classes
-    calib: Optional[VodCalibration]  # VoD only
 
 
 @dataclass(frozen=True)
@@ -103,10 +98,12 @@ def write_perturbed_detections(
     N(0, yaw_sigma_rad). Refuses a non-empty ``out_dir`` unless ``overwrite`` (stale files of
     other frames would join the evaluated frame set). Deterministic for a seed.
     """
-    if fmt not in ("vod", "astyx"):
-        raise MvfanError(f"format: expected 'vod' or 'astyx', got {fmt!r}")
+    if fmt not in DATASETS:
+        raise MvfanError(f"format: expected {' or '.join(repr(name) for name in DATASETS)}, got {fmt!r}")
     noise = _Noise(miss_rate, false_positives_per_frame, center_sigma_m, yaw_sigma_rad, size_sigma)
-    classes, truths = _load_split(fmt, data_root, split)
+    entry = DATASETS[fmt]
+    ds = entry.open(data_root, split)
+    classes, truths = _load_split(ds)
     out = _prepare(Path(out_dir), overwrite)
     ground = _ground_plane(fmt, truths)
     kept = missed = false_pos = total = written = 0
@@ -115,32 +112,20 @@ def write_perturbed_detections(
         for truth in tqdm(truths, desc=f"detections {fmt}", unit="frame", disable=not progress):
             rng = np.random.default_rng([seed, zlib.crc32(truth.frame_id.encode("utf-8"))])
             det, n_kept, n_fp = _perturb(fmt, truth, classes, noise, ground, rng)
-            if fmt == "vod":
-                write_vod_detection_file(out / f"{truth.frame_id}.txt", det, truth.calib)
-            else:
-                write_astyx_detection_file(out / f"{truth.frame_id}.json", det)
+            entry.write_detection_file(ds, out / f"{truth.frame_id}{entry.detection_suffix}", det)
             written += 1
             kept, false_pos, total = kept + n_kept, false_pos + n_fp, total + len(det)
             missed += int((truth.labels >= 0).sum()) - n_kept
     return PerturbedDetectionsSummary(fmt, split, seed, len(truths), total, kept, missed, false_pos, str(out))
 
 
-def _load_split(fmt: str, root: PathLike, split: str) -> Tuple[Tuple[str, ...], List[_FrameTruth]]:
-    """Boxes, labels (and VoD calibrations) of every frame; points are not read."""
+def _load_split(ds: RadarDataset) -> Tuple[Tuple[str, ...], List[_FrameTruth]]:
+    """Boxes and labels (of the dataset's detection classes) of every frame; points are not read."""
     truths = []
-    if fmt == "vod":
-        vod = VodDataset(root, split, classes=VOD_DETECTION_CLASSES)
-        for frame_id in vod.frame_ids:
-            objects, calib = vod.load_labels(frame_id), vod.load_calib(frame_id)
-            labels = labels_for([o.type for o in objects], vod.classes).numpy()
-            truths.append(_FrameTruth(frame_id, vod_objects_to_radar(objects, calib), labels, calib))
-        return vod.classes, truths
-    astyx = AstyxDataset(root, split, classes=ASTYX_DETECTION_CLASSES)
-    for frame_id in astyx.frame_ids:
-        objects = astyx.load_objects(frame_id)
-        labels = labels_for([o.classname for o in objects], astyx.classes).numpy()
-        truths.append(_FrameTruth(frame_id, astyx_objects_to_boxes(objects), labels, None))
-    return astyx.classes, truths
+    for frame_id in ds.frame_ids:
+        boxes, names = ds.load_boxes(frame_id)
+        truths.append(_FrameTruth(frame_id, boxes, labels_for(names, ds.classes).numpy()))
+    return ds.classes, truths
 
 
 def _prepare(out: Path, overwrite: bool) -> Path:
@@ -157,7 +142,7 @@ def _ground_plane(fmt: str, truths: Sequence[_FrameTruth]) -> np.ndarray:
     if len(boxes) >= _MIN_BOXES_FOR_PLANE:
         design = np.column_stack([np.ones(len(boxes)), boxes[:, 0], boxes[:, 1]])
         return np.linalg.lstsq(design, bottom, rcond=None)[0]
-    height = VOD_SENSOR.height_m if fmt == "vod" else ASTYX_SENSOR.height_m
+    height = PROFILES[fmt].sensor.height_m
     return np.array([float(np.median(bottom)) if len(boxes) else -height, 0.0, 0.0])
 
 
@@ -195,7 +180,7 @@ def _false_positives(fmt: str, classes: Tuple[str, ...], rate: float, ground: np
     n = int(rng.poisson(rate))
     if n == 0:
         return np.zeros((0, 7)), np.zeros(0, dtype=np.int64)
-    table = VOD_ACTORS if fmt == "vod" else ASTYX_ACTORS
+    table = PROFILES[fmt].actors
     labels = rng.integers(0, len(classes), n)
     mean = np.array([table[classes[c]][1][0] for c in labels], dtype=np.float64)  # (F, 3) l, w, h
     size = mean * np.exp(rng.normal(0.0, FP_SIZE_SIGMA, (n, 3)))

@@ -13,7 +13,6 @@ from mvfan.sim.measure import scan
 from mvfan.sim.profiles import PROFILES, SCAN_PERIOD_S, EgoPrior, Profile
 from mvfan.sim.rays import line_of_sight, probe_points
 from mvfan.sim.sensor import GROUND, UNLABELLED_ACTOR, Pose, SensorModel
-from mvfan.sim.vod_format import vod_written_boxes
 from mvfan.sim.world import World, rot_z
 
 OCCLUSION_PROBES = 16  # probe rays per annotated object
@@ -156,8 +155,7 @@ def simulate_frame(fmt: str, index: int, seed: int, scans: int = 1) -> SimFrame:
     seen = _with_group(world, elements, (occluded < profile.hidden_share))
     elements, boxes, quat, vel, occluded = elements[seen], boxes[seen], quat[seen], vel[seen], occluded[seen]
     names = tuple(world.label[i] for i in elements)
-    if fmt == "vod":
-        boxes = vod_written_boxes(boxes, names)
+    boxes = profile.written_boxes(boxes, names)
     # static world elements count as ground; road users outside the annotation get their own code
     lookup = np.where([bool(name) for name in world.label], UNLABELLED_ACTOR, GROUND).astype(np.int64)
     lookup[elements] = np.arange(elements.size)

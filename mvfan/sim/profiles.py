@@ -6,15 +6,17 @@ Values were calibrated so that the simulated statistics match the real ones of D
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
-from typing import Callable, Tuple
+from pathlib import Path
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from mvfan.data.astyx import ASTYX_FEATURES
-from mvfan.data.vod import VOD_FEATURES
+from mvfan.datasets.astyx.loader import ASTYX_FEATURES
+from mvfan.datasets.vod.loader import VOD_FEATURES
 from mvfan.sim import astyx_format, vod_format
-from mvfan.sim.scenes import astyx_scene, vod_scene
+from mvfan.sim.scenes import ASTYX_ACTORS, VOD_ACTORS, astyx_scene, vod_scene
 from mvfan.sim.sensor import SensorModel
 from mvfan.sim.world import World
 
@@ -49,6 +51,18 @@ class Profile:
     frame_id: Callable[[int], str]
     annotator_offset_m: Tuple[float, float, float]  # camera/lidar position in the radar frame
     hidden_share: float  # objects occluded more than this from the annotator's view get no label
+    actors: Dict[str, Tuple[str, Tuple]]  # class -> (surface, size prior) of the scene's road users
+    # the files: folders first, then each frame (out, SimFrame, index), then a manifest (out, frame ids) if the release has one
+    make_folders: Callable[[Path], None]
+    write_frame: Callable[[Path, object, int], None]
+    write_manifest: Optional[Callable[[Path, List[str]], None]]
+    # boxes (M, 7), class names -> the boxes a loader reads back from the written labels
+    written_boxes: Callable[[np.ndarray, Sequence[str]], np.ndarray]
+    # radar-frame points (N, 3) -> (N,) inside the detection view beyond the range (VoD: the camera image); None: no such view
+    camera_view: Optional[Callable[[np.ndarray], np.ndarray]]
+    moving_column: str  # the Doppler column that tells moving points (|v| > 0.5 m/s) in the summary
+    moving_definition: str
+    report_range_bins: Tuple[float, ...]  # object-range bins (m) of the report's hit shares
 
 
 VOD_SENSOR = SensorModel(
@@ -74,6 +88,20 @@ ASTYX_SENSOR = SensorModel(
     ground_bounce_prob=0.15, ground_bounce_loss_db=(3.0, 10.0), sidelobe_db=55.0, sidelobe_offset_deg=(6.0, 25.0),
 )
 
+@functools.lru_cache(maxsize=None)
+def _astyx_calibration() -> str:
+    return astyx_format.calibration_json(ASTYX_SENSOR.ground_up)  # the same for every frame
+
+
+def _write_astyx_frame(root: Path, frame, index: int) -> None:
+    astyx_format.write_astyx_frame(root, frame, index, _astyx_calibration())
+
+
+def _as_written(boxes: np.ndarray, names: Sequence[str]) -> np.ndarray:
+    """Astyx labels keep the boxes as simulated (full-precision JSON)."""
+    return boxes
+
+
 PROFILES = {
     "vod": Profile(
         fmt="vod", sensor=VOD_SENSOR, scene=vod_scene,
@@ -81,7 +109,11 @@ PROFILES = {
                      speed_range=(2.0, 15.0), yaw_rate_std=0.08),
         max_scans=5, feature_names=VOD_FEATURES, columns=vod_format.vod_columns, in_view=vod_format.vod_in_view,
         frame_id=vod_format.vod_frame_id, annotator_offset_m=(-1.54, 0.09, 0.82),  # the camera (VoD calib)
-        hidden_share=0.95,
+        hidden_share=0.95, actors=VOD_ACTORS,
+        make_folders=vod_format.make_vod_folders, write_frame=vod_format.write_vod_frame, write_manifest=None,
+        written_boxes=vod_format.vod_written_boxes, camera_view=vod_format.vod_camera_view,
+        moving_column="v_r_comp", moving_definition="|v_r_comp| > 0.5 m/s, ego-motion compensated",
+        report_range_bins=(0, 10, 20, 30, 40, 50),
     ),
     "astyx": Profile(
         fmt="astyx", sensor=ASTYX_SENSOR, scene=astyx_scene,
@@ -92,5 +124,10 @@ PROFILES = {
         in_view=astyx_format.astyx_in_view, frame_id=astyx_format.astyx_frame_id,
         annotator_offset_m=(-0.12, 0.02, 0.13),  # the lidar of calibration_json
         hidden_share=0.999,  # Astyx labels even nearly hidden cars (lidar sees through gaps)
+        actors=ASTYX_ACTORS,
+        make_folders=astyx_format.make_astyx_folders, write_frame=_write_astyx_frame,
+        write_manifest=astyx_format.write_astyx_manifest, written_boxes=_as_written, camera_view=None,
+        moving_column="v_r", moving_definition="|V_r| > 0.5 m/s; Astyx V_r is relative to the moving ego vehicle, not compensated",
+        report_range_bins=(0, 20, 40, 60, 80, 120),
     ),
 }

@@ -10,9 +10,10 @@ from typing import Dict, Iterable, List, NamedTuple, Optional, Sequence
 
 import numpy as np
 
-from mvfan.data.astyx import AstyxDataset
+from mvfan.datasets.astyx.loader import AstyxDataset
 from mvfan.sim.dataset import in_detection_view
 from mvfan.sim.frame import simulate_frame
+from mvfan.sim.profiles import PROFILES
 from mvfan.sim.world import points_in_boxes
 
 PERCENTILES = (5, 25, 50, 75, 95)
@@ -109,7 +110,7 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--astyx-root", help="also report the real release's statistics (Astyx only)")
     args = p.parse_args(argv)
-    bins = (0, 10, 20, 30, 40, 50) if args.format == "vod" else (0, 20, 40, 60, 80, 120)
+    bins = PROFILES[args.format].report_range_bins
     start = time.perf_counter()
     columns = {"simulated": statistics(args.format, simulated(args.format, args.frames, args.scans, args.seed), bins)}
     elapsed = time.perf_counter() - start

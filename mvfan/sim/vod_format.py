@@ -14,7 +14,7 @@ import torch
 
 from mvfan.data.kitti_format import (KittiObject, camera_box_corners, camera_to_radar_boxes, format_vod_calib,
                                      objects_to_arrays, parse_kitti_labels, radar_to_camera_boxes)
-from mvfan.data.vod import VOD_FEATURES, VOD_REFERENCE_CALIB
+from mvfan.datasets.vod.loader import VOD_FEATURES, VOD_REFERENCE_CALIB, camera_view_mask
 from mvfan.io import write_atomic
 from mvfan.sim.sensor import Detections
 from mvfan.structures import wrap_angle
@@ -72,6 +72,11 @@ def vod_label_text(boxes: np.ndarray, names: Sequence[str], occlusion: np.ndarra
     return "".join(obj.format() + " 1\n" for obj in vod_label_objects(boxes, names, occlusion, moving))
 
 
+def vod_camera_view(xyz: np.ndarray) -> np.ndarray:
+    """(N,) radar-frame points that project into the camera image of the reference calibration (every simulated frame's)."""
+    return camera_view_mask(xyz, VOD_REFERENCE_CALIB)
+
+
 def vod_written_boxes(boxes: np.ndarray, names: Sequence[str]) -> np.ndarray:
     """The radar boxes a loader reads back from the written (6-decimal) labels, yaw wrapped to
     (-pi, pi]: the simulator reports exactly these."""
@@ -83,8 +88,8 @@ def vod_written_boxes(boxes: np.ndarray, names: Sequence[str]) -> np.ndarray:
     return out
 
 
-def write_vod_frame(root: Path, frame) -> None:
-    """``training/{velodyne,calib,label_2}/<id>.*`` of one :class:`~mvfan.sim.frame.SimFrame`."""
+def write_vod_frame(root: Path, frame, index: int) -> None:
+    """``training/{velodyne,calib,label_2}/<id>.*`` of one :class:`~mvfan.sim.frame.SimFrame` (``index`` is in its id already)."""
     part = root / "training"
     if tuple(frame.feature_names) != VOD_FEATURES:
         raise ValueError(f"a VoD frame needs the columns {VOD_FEATURES}, got {frame.feature_names}")

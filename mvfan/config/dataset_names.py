@@ -1,7 +1,10 @@
-"""The evaluation protocols of each dataset, by name (docs/evaluation.md).
+"""The datasets by name, and what a config or a command line is checked against without loading them.
 
 In the config layer (imports nothing but errors.py; no numpy, no torch): the command line builds its
-options and the config checks its ``train.eval_protocol`` from here without loading the evaluators.
+options (``--dataset``, ``--protocol``) and the config checks ``data.dataset``, ``data.num_scans`` and
+``train.eval_protocol`` from here. Everything else about a dataset (loader, detection files, ground
+truth, protocols) lives in its home, ``mvfan/datasets/<name>/``, and its entry of
+:data:`mvfan.datasets.DATASETS`, whose keys are the names here (docs/layout.md).
 """
 
 from __future__ import annotations
@@ -10,7 +13,7 @@ from typing import Optional
 
 from mvfan.errors import MvfanError
 
-__all__ = ["PROTOCOLS", "resolve_protocol"]
+__all__ = ["NUM_SCANS", "PROTOCOLS", "TITLES", "resolve_protocol"]
 
 # The protocols of each dataset, the default first (docs/evaluation.md):
 # * vod: the VoD devkit's evaluation as maintained (its main branch; equal to OpenPCDet's KITTI evaluator);
@@ -18,6 +21,10 @@ __all__ = ["PROTOCOLS", "resolve_protocol"]
 # * astyx: Car at IoU 0.5 on the correct radar-frame boxes;
 # * astyx-rpfa: the RPFA-Net pipeline behind the published Astyx numbers, its geometry errors included.
 PROTOCOLS = {"vod": ("vod", "vod-devkit-1.0.3"), "astyx": ("astyx", "astyx-rpfa")}
+# How messages name each dataset.
+TITLES = {"vod": "VoD", "astyx": "Astyx"}
+# The numbers of accumulated radar scans each dataset is released with (VoD: radar, radar_3frames, radar_5frames).
+NUM_SCANS = {"vod": (1, 3, 5), "astyx": (1,)}
 
 
 def resolve_protocol(dataset: str, protocol: Optional[str] = None) -> str:

@@ -112,6 +112,8 @@ class VodDataset(RadarDataset):
         transforms: applied to each frame with a seeded generator (see RadarDataset).
     """
 
+    dataset_name = "vod"
+
     def __init__(
         self,
         root: PathLike,
@@ -179,6 +181,14 @@ class VodDataset(RadarDataset):
         objects = parse_kitti_labels(path)
         check_vod_classes(objects, path)
         return objects if keep_dontcare else [o for o in objects if not is_dontcare(o)]
+
+    def load_boxes(self, frame_id: str) -> Tuple[np.ndarray, List[str]]:
+        objects = self.load_labels(frame_id)
+        return vod_objects_to_radar(objects, self.load_calib(frame_id)), [o.type for o in objects]
+
+    def view_mask(self, frame: Frame) -> np.ndarray:
+        """(N,) the points of ``frame`` that project into the camera image."""
+        return camera_view_mask(frame.points[:, :3].numpy(), self.load_calib(frame.frame_id))
 
     def load_frame(self, frame_id: str) -> Frame:
         point_file, _, label_file = self.paths(frame_id)

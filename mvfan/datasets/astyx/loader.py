@@ -288,6 +288,8 @@ class AstyxDataset(RadarDataset):
         transforms, seed: see RadarDataset.
     """
 
+    dataset_name = "astyx"
+
     def __init__(
         self,
         root: PathLike,
@@ -324,6 +326,10 @@ class AstyxDataset(RadarDataset):
 
     def load_calib(self, frame_id: str) -> AstyxCalibration:
         return read_astyx_calibration(self.path("calib", frame_id))
+
+    def load_boxes(self, frame_id: str) -> Tuple[np.ndarray, List[str]]:
+        objects = self.load_objects(frame_id)
+        return astyx_objects_to_boxes(objects), [o.classname for o in objects]
 
     def load_frame(self, frame_id: str) -> Frame:
         points, names = select_columns(self.load_points(frame_id), ASTYX_FEATURES, self.point_features, self.path("points", frame_id))

@@ -5,12 +5,11 @@ from __future__ import annotations
 from typing import Optional, Tuple
 
 from mvfan.config import Config
-from mvfan.data.astyx import AstyxDataset
 from mvfan.data.dataset import RadarDataset, collect_split_problems
 from mvfan.data.gt_sampling import GtDatabase, GtSampling, gt_database_from_dataset
 from mvfan.data.inspect import SplitCheck, SplitCheckError, check_split
 from mvfan.data.transforms import Compose, build_eval_transforms, build_train_transforms
-from mvfan.data.vod import VodDataset
+from mvfan.datasets import DATASETS
 from mvfan.errors import ConfigError
 
 
@@ -44,12 +43,7 @@ def _open_dataset(cfg: Config, split: str, *, train: bool, root: Optional[str], 
     if not root:
         raise ConfigError("data.root: no dataset root given (set data.root in the config, or pass --data-root)")
     transforms = _train_transforms(cfg) if train else build_eval_transforms(point_range_m=data.point_range_m)
-    if data.dataset == "vod":
-        return VodDataset(
-            root, split, num_scans=data.num_scans, classes=data.classes, point_features=data.point_features,
-            camera_view_filter=data.camera_view_filter, transforms=transforms, seed=seed,
-        )
-    return AstyxDataset(root, split, classes=data.classes, point_features=data.point_features, transforms=transforms, seed=seed)
+    return DATASETS[data.dataset].from_config(data, root, split, transforms, seed)
 
 
 def _train_transforms(cfg: Config, gt_sampling: Optional[GtSampling] = None) -> Compose:

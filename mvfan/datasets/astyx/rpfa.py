@@ -26,14 +26,13 @@ from typing import Dict, Mapping, Optional, Sequence
 
 import numpy as np
 
-from mvfan.data.astyx import AstyxCalibration, AstyxObject, quaternion_to_matrix, quaternion_to_yaw
 from mvfan.data.kitti_format import KittiObject
+from mvfan.datasets.astyx.loader import AstyxCalibration, AstyxObject, quaternion_to_matrix, quaternion_to_yaw
+from mvfan.datasets.astyx.protocol import ASTYX_EVAL_CLASSES, ASTYX_LEVELS, MAX_OCCLUSION
 from mvfan.errors import MvfanError
-from mvfan.eval.astyx import ASTYX_EVAL_CLASSES, ASTYX_LEVELS, MAX_OCCLUSION
 from mvfan.eval.boxes import EvalBoxes, compute_overlaps
-from mvfan.eval.kitti_ap import evaluate_curve
+from mvfan.eval.kitti_ap import NEIGHBOUR_CLASSES, evaluate_curve
 from mvfan.eval.protocol import ProtocolResult, match_input
-from mvfan.eval.vod import NEIGHBOUR_CLASSES
 
 PROTOCOL_NAME = "astyx-rpfa"
 # clean_data's MIN_HEIGHT per level (px): ground truth at or below it, detections below it are ignored.

@@ -2,7 +2,7 @@
 
 Difficulty is cumulative on occlusion (easy 0, moderate <= 1, hard <= 2); ground truth outside a
 level is ignored. The boxes are the correct ones: radar frame, yaw-only, length along the
-heading. :mod:`mvfan.eval.astyx_rpfa` is the RPFA-Net pipeline behind the published numbers.
+heading. :mod:`mvfan.datasets.astyx.rpfa` is the RPFA-Net pipeline behind the published numbers.
 """
 
 from __future__ import annotations

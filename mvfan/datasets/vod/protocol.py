@@ -20,7 +20,7 @@ import torch
 
 from mvfan.errors import MvfanError
 from mvfan.eval.boxes import EvalBoxes, compute_overlaps
-from mvfan.eval.kitti_ap import evaluate_curve
+from mvfan.eval.kitti_ap import NEIGHBOUR_CLASSES, evaluate_curve
 from mvfan.eval.protocol import ProtocolResult, match_input
 from mvfan.ops.iou import box2d_iou
 
@@ -33,8 +33,6 @@ MIN_HEIGHT_PX = 40.0
 # Driving corridor, camera frame, bottom-centre location: -4 <= x <= 4 and z <= 25 (metres).
 CORRIDOR_X_M = 4.0
 CORRIDOR_Z_M = 25.0
-# kitti-object-eval-python's neighbour classes, kept as in the devkit: they are ignored, not FPs.
-NEIGHBOUR_CLASSES = {"car": "van", "pedestrian": "person_sitting"}
 # vod-tudelft 1.0.3 only: its calculate_iou_partly adds these to every detection before computing
 # overlaps (its first argument, named gt_annotations, receives the detections): rotation_y + 0.01
 # rad for BEV and 3D, and + 0.01 px to all four image-box coordinates for 2D; the filters use the
