@@ -1,35 +1,20 @@
 """`mvfan bench`: end-to-end latency per frame of PointPillars and MVFAN, with a per-stage breakdown.
 
-For every selected input (``vod_1scan``, ``vod_5scan``, ``astyx``), model (``pointpillars``,
-``mvfan``) and precision (``auto``: bf16 where the machine computes it natively, else fp32; or
-``fp32``, ``bf16``) one worker process builds the model of the built-in config
-(``vod_pointpillars`` / ``vod_mvfan``, 5 accumulated scans for ``vod_5scan``;
-``astyx_pointpillars`` / ``astyx_mvfan``), then runs batch-1 inference frame by frame:
+For every selected input (``vod_1scan``, ``vod_5scan``: simulated; ``astyx``: the release that
+``--astyx-root`` or ``$MVFAN_ASTYX_ROOT`` names), model (``pointpillars``, ``mvfan``) and precision
+(``auto``, ``fp32``, ``bf16``) one worker process builds the model of the built-in config with
+seeded random weights (:func:`config_name`) and runs batch-1 inference frame by frame, timing
+``preprocess`` (reading, filters, crop, collation), the network's stages (forward hooks: ``bev_view``,
+``cyl_view``, ``positional_map``, ``radar_backbone``, ``bev_backbone``, ``head``; ``other`` is the
+rest) and ``decode``. The workers of one input run their timed frames in alternating blocks
+(``ROUNDS``, the order reversed every round); each reports the median and p90 of its end-to-end
+times and its peak memory (resident set on the CPU, allocated device memory on CUDA), and the JSON
+names the machine and, per figure, the precision and kernel layout. ``decode_full_ms`` decodes with
+every anchor above a zero threshold. ``--scaling`` times Astyx-like frames of fixed point counts
+(``SCALING_POINTS``); ``--reference`` the plain model instead of
+:func:`mvfan.engine.fast_inference.optimize_for_inference`.
 
-* ``preprocess``: reading the frame from disk, the dataset's filters and range crop, collation;
-* the network, split into its stages by forward hooks (``bev_view``, ``cyl_view``,
-  ``positional_map``, ``radar_backbone``, ``bev_backbone``, ``head``; ``other`` is the rest:
-  normalisation, scattering to the canvas, anchors);
-* ``decode``: score threshold, box decoding and per-class rotated NMS.
-
-End-to-end latency is the sum; median and p90 are taken over the timed frames after warm-up.
-The workers of one input are alive together and run their timed frames in alternating blocks
-(``ROUNDS`` of them, the order reversed every round), so that a noisy machine slows every model
-alike and the MVFAN / PointPillars ratio survives it. Peak memory is the worker's peak resident set
-(the whole process: Python, torch, data, model) on the CPU, or the peak allocated device memory
-on CUDA: a process per configuration keeps each figure its own. The JSON names the machine
-(CPU model, instruction sets, the kernels torch runs, native bf16, threads) and, per figure, the
-precision and why it was chosen, and the layout of the 2D networks. VoD inputs are simulated; Astyx inputs are the
-frames of the release that ``--astyx-root`` or ``$MVFAN_ASTYX_ROOT`` names (a simulated one works too). Weights are random (seeded): latency does not depend on them,
-except that NMS gets fewer boxes than a trained model gives (``decode_full_ms``, decoding with
-every anchor above a zero threshold, bounds that cost).
-
-``--scaling`` instead times Astyx-like frames of a fixed number of points (default 250, 1k, 2k,
-5k, 10k; drawn from the Astyx frames' in-range points with 5 cm jitter), to check that the
-N x N maps of the Positional Map and the Radar Assisted Blocks stay bounded.
-
-By default the optimised inference path runs (:func:`mvfan.engine.fast_inference.optimize_for_inference`,
-what ``mvfan predict`` and ``mvfan evaluate`` use); ``--reference`` times the plain model.
+What the figures mean and how to read them: docs/speed.md, "Measuring: `mvfan bench`".
 """
 
 from __future__ import annotations

@@ -1,10 +1,8 @@
 """Memory layout and convolution kernels of the 2D networks, chosen for the machine by measurement.
 
 Which layout and which weight-gradient kernels are fastest depends on the CPU, the precision and
-the layer widths, by factors of 2 to 6 (benchmarks/RESULTS.md): oneDNN's bf16 AMX kernels want
-channels_last; on an AVX2 CPU its float32 weight gradients of channels_last convolutions run at a
-quarter of the FMA peak, where the GEMM formulation of :mod:`mvfan.ops.conv` runs near it. So the
-choice is made per network part and per machine:
+the layer widths (docs/speed.md, "Every CPU", says by how much and why), so the choice is made per
+network part and per machine:
 
 * parts: ``views`` (the ResNets of the BEV and cylinder views) and ``backbone`` (the BEV backbone
   and the anchor head);
@@ -54,22 +52,15 @@ __all__ = ["KERNEL_SETTINGS", "PARTS", "KernelPlan", "PartPlan", "apply_plan", "
 
 KERNEL_SETTINGS = ("auto", "native", "gemm", "contiguous")
 PARTS = ("views", "backbone")
-# The probe runs every network at batch 1 on its whole canvas (up to this many pixels, which covers
-# the Astyx BEV canvas of 624 x 496): on a crop of 128 x 128 the layouts' fixed costs hid a 5x
-# difference of the full-size convolutions; on half the Astyx canvas the AVX2 probe of MVFAN's
-# backbone put the default layout within the noise of channels_last + GEMM and chose it in one of
-# four runs, though its steps were 1.15x slower; and on dense random canvases (without the pillar
-# convolution, the crops and the gathers of the real path) it picked layouts that were 1.1-2x
-# slower in real steps and frames.
+# The probe runs every network at batch 1 on its whole canvas, up to this many pixels (the Astyx BEV
+# canvas of 624 x 496 is probed whole); docs/speed.md, "How the probe was settled", says why.
 PROBE_PIXELS = 320_000
 PROBE_ROUNDS = 2
 # Candidates whose first (warm-up) run took this many times the fastest one's are not timed further.
 PRUNE_FACTOR = 3.0
 # A part of 16 channels or more runs in the default layout only if the probe finds it this much
 # faster than the fastest channels_last candidate: the probe (batch 1) sees too little of that
-# layout's cost in training. Under AVX2 in fp32 it put the default layout within 1% of
-# channels_last + GEMM for PointPillars' backbone and 6% ahead for MVFAN's (one probe in four),
-# where real steps of batch 2 were 1.39x and 1.14-1.24x slower with it (benchmarks/RESULTS.md).
+# layout's cost in training (docs/speed.md, "How the probe was settled").
 CONTIGUOUS_MARGIN = 1.25
 
 

@@ -1,31 +1,19 @@
-"""Keep freed memory for reuse: glibc's malloc otherwise unmaps every large block when it is freed.
+"""Keep freed memory for reuse, and hand back the free pages a forked loader worker inherits.
 
-A forward pass allocates and frees the same large activations (canvases, convolution outputs of a
-few MB each) frame after frame. glibc serves blocks above its mmap threshold with a fresh ``mmap``
-and gives them back with ``munmap`` on free, so every frame pays the page faults of touching that
-memory again. On the 2-core development CPU that was about a quarter of PointPillars' bf16
-inference time (benchmarks/RESULTS.md). Raising the mmap threshold to 32 MB (glibc's largest) and
-the trim threshold to 1 GB keeps those blocks in the heap for reuse, as jemalloc or tcmalloc would.
-Blocks above 32 MB would still be mmapped, and while training nearly every activation is (a
-64-channel map of two Astyx frames is 40 MB): a fresh 40 MB block costs about 10 ms of page faults,
-more than the operation that fills it (ReLU: 2 ms). So mmap is turned off for the main heap as well
+:func:`retain_freed_memory` tunes glibc's malloc so that the large blocks a forward pass or a
+training step frees stay in the heap for the next one instead of being unmapped: the mmap
+threshold at 32 MB (glibc's largest), the trim threshold at 1 GB, and no mmap for the main heap
 (``M_MMAP_MAX`` 0; glibc still maps memory where the heap cannot grow, and for other threads'
-arenas). That made bf16 training steps 1.16x faster and raised their peak memory by 10% (PointPillars,
-1.4 -> 1.56 GB at batch 2) to 22% (MVFAN, 2.9 -> 3.5 GB): the heap keeps blocks that a later, larger
-request cannot reuse (benchmarks/RESULTS.md). After its peak the process keeps what it freed below
-the top of the heap.
+arenas). After its peak the process keeps what it freed below the top of the heap. ``mvfan``
+applies it to the commands that run models (train, predict, evaluate, visualize, demo, bench);
+library users can call it themselves. ``MVFAN_MALLOC=default`` keeps glibc's defaults. Elsewhere
+than Linux with glibc it does nothing.
 
-``mvfan`` applies it to the commands that run models (train, predict, evaluate, visualize, demo,
-bench); library users can call :func:`retain_freed_memory` themselves. Set ``MVFAN_MALLOC=default``
-to keep glibc's defaults. Elsewhere than Linux with glibc it does nothing.
+:func:`release_inherited_memory`, the ``worker_init_fn`` of mvfan's loaders, hands the free pages a
+forked DataLoader worker inherited from that heap back right after the fork (``malloc_trim(0)``),
+so that only the live data stays shared with the parent.
 
-A forked DataLoader worker inherits that heap, freed blocks included, shared copy-on-write with the
-parent. The parent rewrites its freed blocks at every step, and each write to a shared page leaves
-the old copy to the worker: within an epoch the worker held a private copy of the whole heap
-(MVFAN at batch 4: 8.85 GB of the parent's 8.92 GB, doubling the run's memory; docs/results.md,
-"Where the runs stand"). :func:`release_inherited_memory`, the ``worker_init_fn`` of mvfan's loaders,
-hands the free pages back in the worker right after the fork (``malloc_trim(0)``), so that only the
-live data stays shared.
+Why, and what both do to speed and peak memory: docs/speed.md, "Freed memory kept for reuse".
 """
 
 from __future__ import annotations
