@@ -26,11 +26,11 @@ import signal
 import threading
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Dict, Iterator, List, Optional, Tuple
+from typing import Dict, Iterator, List, Tuple
 
 from mvfan.errors import MvfanError
 
-__all__ = ["FAIL_ENV", "Interrupted", "KILL_ENV", "KILL_POINTS", "STOP_SIGNALS", "describe_os_error", "kill_point",
+__all__ = ["FAIL_ENV", "Interrupted", "KILL_ENV", "KILL_POINTS", "STOP_SIGNALS", "kill_point",
            "quiet_worker_signals", "reset_test_hooks", "stop_on_signals", "write_fault"]
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -186,9 +186,3 @@ def reset_test_hooks() -> None:
     """Forget how often the hooks' points were passed (for tests that set the variables in-process)."""
     _passed.clear()
     _writes.clear()
-
-
-def describe_os_error(err: OSError, fallback: Optional[Path] = None) -> str:
-    """``PATH: cause`` of a failed file operation (the path the error names, else ``fallback``)."""
-    where = err.filename or fallback or "?"
-    return f"{where}: {err.strerror or err}"

@@ -233,12 +233,6 @@ def parse_kitti_labels(path: PathLike, text: Optional[str] = None) -> List[Kitti
     return [parse_label_line(raw, path, n) for n, raw in enumerate(text.splitlines(), start=1) if raw.strip()]
 
 
-def write_kitti_labels(path: PathLike, objects: Sequence[KittiObject]) -> None:
-    """Write a label file (an empty file for no objects)."""
-    text = "".join(obj.format() + "\n" for obj in objects)
-    Path(path).write_text(text, encoding="utf-8")
-
-
 # --------------------------------------------------------------------------- box conversion
 
 

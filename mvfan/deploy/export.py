@@ -11,7 +11,6 @@ compared with the PyTorch model's (:func:`check_equal`); an export whose graph d
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import math
@@ -245,12 +244,3 @@ def export_openvino(onnx_data: bytes, out: Path, *, overwrite: bool = False) -> 
     tmp.unlink()
     write_atomic(out, text)
     return out
-
-
-def file_digest(path: Path) -> str:
-    """sha256 of a file, for the metadata's source line."""
-    h = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()

@@ -32,7 +32,7 @@ Outputs: ``cls_logits`` (1, A, classes), ``box_deltas`` (1, A, 7), ``dir_logits`
 from __future__ import annotations
 
 import copy
-from typing import Dict, List, Optional, Tuple
+from typing import Dict, List, Tuple
 
 import torch
 from torch import Tensor, nn

@@ -16,7 +16,6 @@ no memory), so an exported model crops, plans and decodes exactly as the PyTorch
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple, Union
 

@@ -30,7 +30,7 @@ Which one a machine runs is measured at start-up (:mod:`mvfan.engine.kernels`).
 
 from __future__ import annotations
 
-from typing import Iterable, Optional, Sequence, Tuple
+from typing import Iterable, Optional, Sequence
 
 import torch
 import torch.nn.functional as F
