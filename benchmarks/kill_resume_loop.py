@@ -2,7 +2,7 @@
 
     python benchmarks/kill_resume_loop.py --kills 24 [--seed 0] [--epochs 3] [--work DIR]
 
-Trains the tiny MVFAN of tests/engine_helpers.py (TINY) on a simulated VoD split (18 training and 6
+Trains the tiny MVFAN of tests/support/engine_helpers.py (TINY) on a simulated VoD split (18 training and 6
 validation frames, 4 steps an epoch, a checkpoint every 2 steps, validation after every epoch).
 The reference run is uninterrupted. Then each launch of the same run is killed, either from outside
 after a random delay (wherever it is: start-up, a step, a checkpoint write, a validation) or by the
@@ -38,7 +38,7 @@ import torch
 PROJECT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(PROJECT / "tests"))
 
-from engine_helpers import TINY, mvfan_cmd, set_args  # noqa: E402
+from support.engine_helpers import TINY, mvfan_cmd, set_args  # noqa: E402
 
 from mvfan.engine.checkpoint import CheckpointError, load_checkpoint, load_model  # noqa: E402
 from mvfan.engine.logging import read_metrics  # noqa: E402

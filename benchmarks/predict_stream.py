@@ -4,7 +4,7 @@
                                         [--keep] [--work DIR] [--json FILE]
 
 Simulates FRAMES View-of-Delft frames (one split, ``all``), writes a checkpoint of CONFIG (a built-in
-config, or ``tiny``: the tiny MVFAN of tests/engine_helpers.py) with random weights (memory and
+config, or ``tiny``: the tiny MVFAN of tests/support/engine_helpers.py) with random weights (memory and
 time do not depend on the weights' values, only on how many boxes pass the score threshold), and
 runs `mvfan predict` on that split in this process (mvfan.cli.main, as the command line runs it,
 the heap setting of mvfan/engine/memory.py included). After every batch it records the resident
@@ -85,7 +85,7 @@ def prepare(work: Path, frames: int, config: str) -> Path:
         ids = (data / "ImageSets" / "train.txt").read_text().split()
         write_split_lists(data / "ImageSets", {"all": ids})
     if config == "tiny":
-        from engine_helpers import TINY
+        from support.engine_helpers import TINY
 
         cfg = load_config("vod_mvfan", TINY + [f"data.root={data}"])
     else:

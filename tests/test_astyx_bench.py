@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from engine_helpers import PROJECT, TINY
+from support.engine_helpers import PROJECT, TINY
 
 SCRIPT = PROJECT / "benchmarks" / "astyx.py"
 # TINY is MVFAN at VoD-like reduced size; on Astyx data the anchors and ranges still fit.

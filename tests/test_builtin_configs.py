@@ -1,7 +1,7 @@
 """The shipped configs resolve to exactly what they resolved to when they were complete flat files.
 
 tests/data/resolved_configs/NAME.yaml is the resolved config of each built-in and of each benchmark
-config, written by tests/regen_resolved_configs.py (see its docstring for regenerating one field
+config, written by tests/support/regen_resolved_configs.py (see its docstring for regenerating one field
 after a meant change).
 """
 
@@ -15,7 +15,7 @@ import yaml
 from mvfan.config import CONFIG_DIR, Config, builtin_config_names, config_from_dict, config_to_dict, load_config
 from mvfan.config.files import read_config_source
 from mvfan.errors import ConfigError
-from regen_resolved_configs import FIXTURES, field_differences, shipped_configs
+from support.regen_resolved_configs import FIXTURES, field_differences, shipped_configs
 
 SHIPPED = shipped_configs()
 

@@ -14,9 +14,9 @@ import torch
 from mvfan.engine.logging import read_metrics
 from mvfan.sim import write_dataset
 
-from engine_helpers import PROJECT
+from support.engine_helpers import PROJECT
 
-WORKER = PROJECT / "tests" / "ddp_worker.py"
+WORKER = PROJECT / "tests" / "support" / "ddp_worker.py"
 # One thread per process on both sides: BatchNorm statistics over sparse canvases change in the
 # last bits with the reduction order, so equal thread counts are what makes the runs comparable.
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_CBWR": "AUTO,STRICT"}

@@ -27,7 +27,7 @@ from mvfan.model import build_model
 from mvfan.sim import write_dataset
 from mvfan.structures import PointBatch
 
-from engine_helpers import randomise_bn
+from support.engine_helpers import randomise_bn
 
 pytest.importorskip("onnx", reason="the deployment extra is not installed: pip install 'mvfan[deploy]'")
 pytest.importorskip("onnxruntime", reason="the deployment extra is not installed: pip install 'mvfan[deploy]'")

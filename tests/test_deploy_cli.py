@@ -6,8 +6,8 @@ import re
 
 import pytest
 
-from engine_helpers import run_mvfan, tiny_checkpoint
 from mvfan.sim import write_dataset
+from support.engine_helpers import run_mvfan, tiny_checkpoint
 
 pytest.importorskip("onnxruntime", reason="the deployment extra is not installed: pip install 'mvfan[deploy]'")
 pytest.importorskip("openvino", reason="the deployment extra is not installed: pip install 'mvfan[deploy]'")
@@ -70,7 +70,7 @@ def test_clear_errors(exported, tmp_path):
 def test_published_pointpillars_scores_the_same_through_onnxruntime(astyx_root, tmp_path):
     """The published Astyx PointPillars on real dev_val frames: the same AP table from the exported
     file as from the checkpoint (fp32), every figure to its printed digits."""
-    from engine_helpers import PROJECT
+    from support.engine_helpers import PROJECT
 
     ckpt = PROJECT / "weights" / "astyx_pointpillars.pt"
     onnx_path = tmp_path / "pp.onnx"

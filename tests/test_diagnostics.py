@@ -18,7 +18,7 @@ from mvfan.errors import ConfigError, MvfanError
 from mvfan.model.attention import AttentionRecord
 from mvfan.sim import write_dataset
 
-from engine_helpers import TINY, set_args
+from support.engine_helpers import TINY, set_args
 
 
 @pytest.fixture(scope="module")

@@ -21,7 +21,7 @@ from mvfan.engine.trainer import prepare_run_dir
 from mvfan.errors import MvfanError
 from mvfan.eval.protocol import metric_at
 
-from engine_helpers import TINY
+from support.engine_helpers import TINY
 
 
 # --------------------------------------------------------------------------- sampler

@@ -23,7 +23,7 @@ from mvfan.ops.pillarize import pillarize, scatter_to_canvas
 from mvfan.sim import write_dataset
 from mvfan.structures import GridSpec
 
-from engine_helpers import randomise_bn
+from support.engine_helpers import randomise_bn
 
 SMALL = [
     "data.point_range_m=[0,-12.8,-3,25.6,12.8,2]", "grid.cylinder_range=[0,0,-3,36.2,pi,2]",

@@ -18,7 +18,7 @@ from mvfan.engine.checkpoint import load_checkpoint
 from mvfan.errors import DataFormatError
 from mvfan.sim import write_dataset
 
-from engine_helpers import TINY, set_args
+from support.engine_helpers import TINY, set_args
 
 
 @pytest.fixture(scope="module")

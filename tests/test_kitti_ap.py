@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from mvfan.eval.kitti_ap import MatchInput, ap_r11, ap_r40, evaluate_curve, select_thresholds
-from official_kitti_statistics import eval_curve
+from support.official_kitti_statistics import eval_curve
 
 
 def _random_frames(rng, n_frames, with_dontcare=False):

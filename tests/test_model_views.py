@@ -12,8 +12,9 @@ from mvfan.model.multiview import MultiScaleResNet, ViewEncoder, ViewFeatures
 from mvfan.model.pfn import PillarFeatureNet, cylinder_coords, decorate_bev, decorate_cylinder, decorated_channels
 from mvfan.model.positional_map import PositionalMap, PositionalMapOutput, frame_sigmoid_attention, local_geometry
 from mvfan.model.radar_backbone import RadarAssistedBlock, RadarFeatureBackbone
-from mvfan.ops.pillarize import gather_from_canvas, pillarize
+from mvfan.ops.pillarize import pillarize
 from mvfan.structures import GridSpec
+from support.pillars import gather_from_canvas
 
 # Odd canvas sizes on purpose: 9 x 7 (BEV) and 15 x 9 (cylinder phi x z).
 BEV = GridSpec(lower=(0.0, -2.8, -3.0), upper=(7.2, 2.8, 2.0), cell_size=(0.8, 0.8, 5.0))

@@ -9,7 +9,7 @@ import torch
 
 from mvfan.ops.iou import bev_intersection, bev_iou, box2d_iou, box3d_iou, boxes3d_iou
 from mvfan.ops.nms import rotated_nms
-from official_rotate_iou import official_bev_iou
+from support.official_rotate_iou import official_bev_iou
 
 D = torch.float64
 

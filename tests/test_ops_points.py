@@ -16,7 +16,6 @@ from mvfan.ops.interpolate import three_nn_interpolate
 from mvfan.ops.knn import knn, knn_between, knn_centres
 from mvfan.ops.pillarize import (
     canvas_axes,
-    gather_from_canvas,
     pillar_centres,
     pillar_to_points,
     pillarize,
@@ -25,6 +24,7 @@ from mvfan.ops.pillarize import (
 from mvfan.ops.sampling import farthest_point_sample, num_samples
 from mvfan.ops.scatter import batch_index_from_offsets, scatter_max, scatter_mean, segment_counts
 from mvfan.structures import GridSpec
+from support.pillars import gather_from_canvas
 
 BEV = GridSpec((0, -25.6, -3), (51.2, 25.6, 2), (0.16, 0.16, 5.0), ("x", "y", "z"))
 CYL = GridSpec((0, 0, -3), (72.4, math.pi, 2), (72.4, math.pi / 1280, 0.05), ("rho", "phi", "z"))

@@ -25,7 +25,7 @@ from mvfan.engine.logging import read_metrics
 from mvfan.engine.trainer import RunOptions, Trainer, prepare_run_dir
 from mvfan.sim import write_dataset
 
-from engine_helpers import TINY, set_args
+from support.engine_helpers import TINY, set_args
 
 CPU = DistContext(device=torch.device("cpu"))
 

@@ -12,9 +12,9 @@ import torch
 
 from mvfan.sim import write_dataset
 
-from engine_helpers import PROJECT
+from support.engine_helpers import PROJECT
 
-WORKER = PROJECT / "tests" / "reliability_ddp_worker.py"
+WORKER = PROJECT / "tests" / "support" / "reliability_ddp_worker.py"
 
 
 @pytest.mark.skipif(not torch.distributed.is_available() or not torch.distributed.is_gloo_available(),

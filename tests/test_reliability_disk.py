@@ -28,7 +28,7 @@ from mvfan.eval.detection_files import INCOMPLETE
 from mvfan.reliability import FAIL_ENV, reset_test_hooks
 from mvfan.sim import write_dataset
 
-from engine_helpers import TINY, Launched, run_mvfan, set_args, tiny_checkpoint
+from support.engine_helpers import TINY, Launched, run_mvfan, set_args, tiny_checkpoint
 
 
 @pytest.fixture(scope="module")

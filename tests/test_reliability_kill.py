@@ -15,7 +15,7 @@ from mvfan.engine.runtime import KILL_ENV, kill_point
 from mvfan.engine.trainer import prepare_run_dir
 from mvfan.errors import MvfanError
 
-from engine_helpers import PROJECT
+from support.engine_helpers import PROJECT
 
 
 def _loop_module():

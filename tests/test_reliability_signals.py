@@ -23,8 +23,8 @@ from mvfan.eval.detection_files import INCOMPLETE
 from mvfan.reliability import KILL_ENV
 from mvfan.sim import write_dataset
 
-from engine_helpers import TINY, Launched, run_mvfan, set_args
-from engine_helpers import tiny_checkpoint as make_tiny_checkpoint
+from support.engine_helpers import TINY, Launched, run_mvfan, set_args
+from support.engine_helpers import tiny_checkpoint as make_tiny_checkpoint
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="process groups read from Linux /proc")
 

@@ -18,7 +18,7 @@ import sys
 
 import pytest
 
-from engine_helpers import PROJECT
+from support.engine_helpers import PROJECT
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 

@@ -17,7 +17,7 @@ from mvfan.engine.checkpoint import load_checkpoint
 from mvfan.engine.logging import read_metrics
 from mvfan.sim import write_dataset
 
-from engine_helpers import PROJECT, TINY, mvfan_cmd, run_mvfan, set_args
+from support.engine_helpers import PROJECT, TINY, mvfan_cmd, run_mvfan, set_args
 
 
 @pytest.fixture(scope="module")

@@ -20,8 +20,8 @@ import re
 import pytest
 import torch
 
-from engine_helpers import PROJECT
 from mvfan.engine.checkpoint import load_model
+from support.engine_helpers import PROJECT
 
 WEIGHTS = PROJECT / "weights"
 RECORD = WEIGHTS / "models.json"

@@ -165,23 +165,6 @@ def scatter_to_canvas(pillar_features: Tensor, pillars: Pillars, channels_last: 
     return canvas.view(pillars.batch_size, channels, height, width)  # (B, C, H, W)
 
 
-def gather_from_canvas(canvas: Tensor, pillars: Pillars) -> Tensor:
-    """Canvas features at the pillars' pixels (differentiable).
-
-    Args:
-        canvas: (B, C, H, W) with the pillars' canvas size.
-        pillars: the pillars.
-
-    Returns:
-        (P, C).
-    """
-    height, width = pillars.canvas_hw
-    if canvas.dim() != 4 or canvas.shape[0] != pillars.batch_size or tuple(canvas.shape[2:]) != (height, width):
-        raise ValueError(f"canvas must be ({pillars.batch_size}, C, {height}, {width}), got shape {tuple(canvas.shape)}")
-    flat = canvas.flatten(2)  # (B, C, H*W)
-    return flat[pillars.pillar_batch, :, pillars.pillar_pixel()]  # (P, C)
-
-
 def pillar_to_points(pillar_features: Tensor, pillars: Pillars) -> Tensor:
     """Each point takes its pillar's feature (also the points beyond the cap).
 

@@ -5,12 +5,12 @@ docs/results.md was trained with). tests/test_builtin_configs.py compares each, 
 these files, so that a change to a YAML file that changes what a shipped config resolves to fails a
 test. When a change is meant (a new field, a new default), regenerate only what it is meant to change:
 
-    python tests/regen_resolved_configs.py --fields train.precision,train.new_field
+    python tests/support/regen_resolved_configs.py --fields train.precision,train.new_field
         update only these key paths in every fixture (added, changed or removed) and refuse any
         other difference, which the change did not mean
-    python tests/regen_resolved_configs.py vod_mvfan
+    python tests/support/regen_resolved_configs.py vod_mvfan
         write the named fixtures from scratch (a new config)
-    python tests/regen_resolved_configs.py
+    python tests/support/regen_resolved_configs.py
         write every fixture from scratch
 
 and read the git diff of tests/data/resolved_configs/ before committing it.
@@ -27,8 +27,8 @@ import yaml
 
 from mvfan.config import builtin_config_names, config_to_dict, dump_config, load_config
 
-FIXTURES = Path(__file__).resolve().parent / "data" / "resolved_configs"
-BENCHMARK_CONFIGS = Path(__file__).resolve().parents[1] / "benchmarks" / "astyx_configs"
+FIXTURES = Path(__file__).resolve().parents[1] / "data" / "resolved_configs"
+BENCHMARK_CONFIGS = Path(__file__).resolve().parents[2] / "benchmarks" / "astyx_configs"
 
 
 def shipped_configs() -> Dict[str, str]:
