@@ -21,13 +21,13 @@ import torch
 from torch import nn
 
 from mvfan.config import builtin_config_names, load_config
-from mvfan.data.build import build_dataset
 from mvfan.data.collate import collate
+from mvfan.datasets.build import build_dataset
 from mvfan.model import build_model
 from mvfan.sim import write_dataset
 from mvfan.structures import PointBatch
 
-from engine_helpers import randomise_bn
+from support.engine_helpers import randomise_bn
 
 pytest.importorskip("onnx", reason="the deployment extra is not installed: pip install 'mvfan[deploy]'")
 pytest.importorskip("onnxruntime", reason="the deployment extra is not installed: pip install 'mvfan[deploy]'")

@@ -4,14 +4,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 
 from mvfan.cli import main
 from mvfan.config import load_config
-from mvfan.data.build import build_dataset
 from mvfan.data.statistics import feature_statistics
+from mvfan.datasets.build import build_dataset
 from mvfan.engine.checkpoint import load_checkpoint
 from mvfan.engine.diagnostics import attention_statistics, part_of
 from mvfan.engine.logging import read_metrics
@@ -19,7 +18,7 @@ from mvfan.errors import ConfigError, MvfanError
 from mvfan.model.attention import AttentionRecord
 from mvfan.sim import write_dataset
 
-from engine_helpers import TINY, set_args
+from support.engine_helpers import TINY, set_args
 
 
 @pytest.fixture(scope="module")

@@ -14,8 +14,8 @@ import torch
 from torch import nn
 
 from mvfan.config import load_config
-from mvfan.data.build import build_dataset
 from mvfan.data.collate import collate
+from mvfan.datasets.build import build_dataset
 from mvfan.engine.fast_inference import InferenceModel, fold_batchnorm, optimize_for_inference
 from mvfan.model import build_model
 from mvfan.model.multiview import MultiScaleResNet
@@ -23,7 +23,7 @@ from mvfan.ops.pillarize import pillarize, scatter_to_canvas
 from mvfan.sim import write_dataset
 from mvfan.structures import GridSpec
 
-from engine_helpers import randomise_bn
+from support.engine_helpers import randomise_bn
 
 SMALL = [
     "data.point_range_m=[0,-12.8,-3,25.6,12.8,2]", "grid.cylinder_range=[0,0,-3,36.2,pi,2]",

@@ -16,14 +16,15 @@ from pathlib import Path
 
 import pytest
 
+from mvfan.datasets.vod.detection_files import read_kitti_dir
 from mvfan.engine.checkpoint import load_checkpoint
 from mvfan.engine.logging import read_metrics
-from mvfan.eval.detection_files import INCOMPLETE, read_kitti_dir
+from mvfan.eval.detection_files import INCOMPLETE
 from mvfan.reliability import KILL_ENV
 from mvfan.sim import write_dataset
 
-from engine_helpers import TINY, Launched, run_mvfan, set_args
-from engine_helpers import tiny_checkpoint as make_tiny_checkpoint
+from support.engine_helpers import TINY, Launched, run_mvfan, set_args
+from support.engine_helpers import tiny_checkpoint as make_tiny_checkpoint
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="process groups read from Linux /proc")
 

@@ -205,7 +205,7 @@ def _export_graph(args: argparse.Namespace, fmt: str) -> int:
 
 def _export_int8(args: argparse.Namespace, model, cfg, onnx_data: bytes, out: Path) -> None:
     """Quantise the exported network on calibration frames and write it as OpenVINO IR."""
-    from mvfan.data.build import build_dataset
+    from mvfan.datasets.build import build_dataset
     from mvfan.deploy.export import save_openvino
     from mvfan.deploy.quantize import FLOAT_PARTS, check_calibration_split, int8_openvino_model, quantized_layers
 
