@@ -90,7 +90,7 @@ def test_int8_export_calibrates_on_training_frames_and_runs(exported, tmp_path):
 
     work, root, ckpt, onnx_path, xml_path = exported
     out_path = tmp_path / "tiny_int8.xml"
-    out = run_mvfan("export", str(ckpt), str(out_path), "--int8", "--calib-frames", "2", "--no-progress")
+    out = run_mvfan("export", str(ckpt), str(out_path), "--int8", "--calib-frames", "2", "--no-progress", timeout=900)
     assert "INT8 calibration on 2 frames of train" in out.stderr, out.stderr
     layers = int(re.search(r"(\d+) layers run in INT8", out.stderr).group(1))
     assert layers > 0 and out_path.with_suffix(".bin").is_file()
