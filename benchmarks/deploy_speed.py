@@ -34,7 +34,8 @@ def main(argv=None) -> int:
     p.add_argument("--rounds", type=int, default=5, help="rounds of turns (default 5)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--backends", default="torch-fp32,torch-bf16,onnxruntime-fp32,openvino-fp32,openvino-bf16",
-                   help="comma-separated BACKEND-PRECISION (torch, onnxruntime, openvino; fp32, bf16)")
+                   help="comma-separated BACKEND-PRECISION (torch, onnxruntime, openvino; fp32, bf16; openvino-int8 with --int8)")
+    p.add_argument("--int8", help="an INT8 model of the checkpoint (`mvfan export CKPT OUT.xml --int8`), timed as openvino-int8")
     p.add_argument("--json", help="write the figures here")
     args = p.parse_args(argv)
     if not args.astyx_root:
@@ -63,6 +64,17 @@ def main(argv=None) -> int:
             def run(batch, net=net, precision=precision):
                 with torch.no_grad(), autocast(precision, torch.device("cpu")):
                     return net.decode(net(batch.points), batch.frame_ids)
+        elif precision == "int8":
+            if not args.int8:
+                p.error("openvino-int8: give --int8 OUT.xml, written by `mvfan export CKPT OUT.xml --int8`")
+            float_precision = "bf16" if describe(torch.device("cpu")).native_bf16 else "fp32"
+            exported = ExportedModel.load(args.int8, "openvino", threads=args.threads, precision=float_precision)
+            if not exported.int8:
+                p.error(f"--int8 {args.int8}: not an INT8 model (no mvfan.precision = int8 in its metadata)")
+
+            def run(batch, exported=exported):
+                with torch.no_grad():
+                    return exported.decode(exported(batch.points), batch.frame_ids)
         else:
             if data is None:
                 data, _ = onnx_bytes(model, cfg, source=args.checkpoint, check=False)
