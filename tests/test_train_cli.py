@@ -82,11 +82,13 @@ def test_train_then_evaluate_predict_and_visualize_through_the_cli(vod_sim, tmp_
     assert c == json.loads((run / "eval" / "step_000008.json").read_text())  # what training's validation saw
     assert c["protocol"] == "vod-devkit-1.0.3" and val[0]["value"] == c["entire_area"]["mAP"]["3d"]["r11"]
 
-    # A threshold no score reaches: every frame still gets its (empty) file.
+    # The highest threshold: every frame still gets its file, empty unless a score reaches 1.0 (a
+    # float32 sigmoid does above a logit of about 17, which a few training steps in bf16 can give).
     empty = tmp_path / "empty"
     assert main(["predict", "--checkpoint", str(last), "--out", str(empty), "--score-threshold", "1.0", "--no-progress"]) == 0
     files = sorted(empty.iterdir())
-    assert len(files) == len(_val_ids(vod_sim)) and all(p.read_text() == "" for p in files)
+    assert sorted(p.stem for p in files) == sorted(_val_ids(vod_sim))
+    assert all(float(line.split()[-1]) >= 1.0 for p in files for line in p.read_text().splitlines())
     assert main(["predict", "--checkpoint", str(last), "--out", str(empty), "--no-progress"]) == 2  # would mix two runs
     assert "use an empty folder or --overwrite" in capsys.readouterr().err
 
