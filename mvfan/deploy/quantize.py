@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
-from typing import Dict, Iterable, List, Optional, Sequence
+from typing import Dict, Iterable, List, Sequence
 
 import numpy as np
 
@@ -167,10 +167,5 @@ def nncf_version() -> str:
     return str(getattr(require("nncf"), "__version__", "unknown"))
 
 
-def int8_precision(meta: Dict[str, str]) -> Optional[str]:
-    """``"int8"`` for a model written by ``mvfan export --int8``, else None."""
-    return "int8" if meta.get(META_PRECISION) == "int8" else None
-
-
 __all__ = ["Calibration", "FLOAT_PARTS", "META_CALIBRATION", "META_PRECISION", "calibration_indices", "calibration_inputs",
-           "check_calibration_split", "int8_openvino_model", "int8_precision", "nncf_version", "quantize_openvino", "quantized_layers"]
+           "check_calibration_split", "int8_openvino_model", "nncf_version", "quantize_openvino", "quantized_layers"]
