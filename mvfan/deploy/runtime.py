@@ -220,7 +220,7 @@ class ExportedModel:
         kept = self.planner._kept_points(points.to("cpu"))
         heads: List[Tuple[Tensor, Tensor, Tensor]] = []
         bounds = kept.offsets.tolist()
-        plan_s = network_s = 0.0
+        network_s = 0.0
         for b in range(kept.batch_size):
             frame = kept.points[bounds[b] : bounds[b + 1]]
             offsets = torch.tensor([0, frame.shape[0]], dtype=torch.int64)
