@@ -17,7 +17,7 @@ from mvfan.engine import checkpoint as ckpt
 from mvfan.engine.logging import MetricsLogger, read_metrics
 from mvfan.engine.precision import check_precision
 from mvfan.engine.sampler import TrainBatchSampler
-from mvfan.engine.trainer import prepare_run_dir
+from mvfan.engine.run_state import prepare_run_dir
 from mvfan.errors import MvfanError
 from mvfan.eval.protocol import metric_at
 

@@ -22,7 +22,8 @@ from mvfan.engine.checkpoint import load_checkpoint, load_model
 from mvfan.engine.distributed import DistContext
 from mvfan.engine.inference import predict_dataset
 from mvfan.engine.logging import read_metrics
-from mvfan.engine.trainer import RunOptions, Trainer, prepare_run_dir
+from mvfan.engine.run_state import prepare_run_dir
+from mvfan.engine.trainer import RunOptions, Trainer
 from mvfan.sim import write_dataset
 
 from support.engine_helpers import TINY, set_args

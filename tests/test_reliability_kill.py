@@ -12,7 +12,7 @@ import pytest
 
 from mvfan.engine.checkpoint import remove_stale_temporaries, save_checkpoint
 from mvfan.engine.runtime import KILL_ENV, kill_point
-from mvfan.engine.trainer import prepare_run_dir
+from mvfan.engine.run_state import prepare_run_dir
 from mvfan.errors import MvfanError
 
 from support.engine_helpers import PROJECT

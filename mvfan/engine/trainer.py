@@ -23,9 +23,7 @@ back) and is counted; ``train.max_nonfinite_steps`` of them in a row stop the ru
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import shutil
 import sys
 import time
 from contextlib import nullcontext
@@ -36,7 +34,7 @@ from typing import Any, Callable, Dict, List, Optional
 import torch
 from tqdm import tqdm
 
-from mvfan.config import Config, config_to_dict, dump_config
+from mvfan.config import Config, dump_config
 from mvfan.data.collate import collate
 from mvfan.data.dataset import collect_split_problems
 from mvfan.data.gt_sampling import GtSampling
@@ -44,7 +42,7 @@ from mvfan.data.statistics import feature_statistics
 from mvfan.datasets import DATASETS
 from mvfan.datasets.build import build_checked_dataset, build_dataset
 from mvfan.datasets.evaluate import evaluate_detections
-from mvfan.engine import checkpoint as ckpt
+from mvfan.engine import run_state
 from mvfan.engine.diagnostics import AttentionProbe, ParameterSnapshot, attention_modules, part_grad_norms
 from mvfan.engine.distributed import DistContext, all_gather_objects, mean_over_ranks, setup, teardown
 from mvfan.engine.inference import predict_dataset
@@ -65,8 +63,6 @@ __all__ = ["NonFiniteStepsError", "RunOptions", "TrainSummary", "Trainer", "trai
 
 # beta2 of each train.optimizer (beta1 is cycled by the one-cycle schedule).
 ADAM_BETA2 = {"adamw": 0.999, "adam_onecycle": 0.99}
-
-RUN_ARTEFACTS = ("checkpoints", "tensorboard", "eval", "metrics.jsonl", "config.yaml", "runtime.json")
 
 
 class NonFiniteStepsError(MvfanError):
@@ -104,29 +100,6 @@ class TrainSummary:
     interrupted: bool = False
     is_main: bool = True
     stop_signal: int = 0  # the signal that stopped an interrupted run (SIGINT, SIGTERM)
-
-
-def prepare_run_dir(run_dir: Path, overwrite: bool) -> None:
-    """Create RUN_DIR; refuse to start over an existing run unless ``overwrite`` (then remove only its files)."""
-    if run_dir.exists() and not run_dir.is_dir():
-        raise MvfanError(f"--out {run_dir}: exists and is not a folder")
-    if (run_dir / "checkpoints" / "last.pt").exists() and not overwrite:
-        raise MvfanError(f"--out {run_dir}: holds a run already; `mvfan train --resume {run_dir}` continues it, "
-                         f"--overwrite starts it afresh")
-    if (run_dir / "checkpoints" / "best.pt").exists() and not overwrite:
-        raise MvfanError(f"--out {run_dir}: holds checkpoints/best.pt but no last.pt (not resumable); --overwrite starts afresh")
-    # Without last.pt, what is there is the log of a run killed before its first checkpoint: it goes too.
-    try:
-        if overwrite or any((run_dir / name).exists() for name in RUN_ARTEFACTS):
-            for name in RUN_ARTEFACTS:
-                path = run_dir / name
-                if path.is_dir():
-                    shutil.rmtree(path)
-                elif path.exists():
-                    path.unlink()
-        run_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise MvfanError(f"--out {run_dir}: cannot prepare the run folder: {err.filename or run_dir}: {err.strerror or err}") from None
 
 
 class Trainer:
@@ -247,15 +220,7 @@ class Trainer:
         machine = describe(self.device)
         print(f"mvfan train: {machine.line()}\nmvfan train: precision {self.precision} ({self.precision_reason}); "
               f"kernels: {self.kernel_plan.describe()}", file=sys.stderr, flush=True)
-        path = self.run_dir / "runtime.json"
-        record = self.runtime_record()
-        try:
-            sessions = json.loads(path.read_text()).get("sessions", []) if path.is_file() else []
-        except (OSError, ValueError, AttributeError):
-            sessions = []
-        record["sessions"] = sessions + [{"started_at_step": self.step, "time": time.strftime("%Y-%m-%d %H:%M:%S"),
-                                          "machine": machine.as_dict()}]
-        write_output(path, json.dumps(record, indent=1) + "\n", "the run's runtime record")
+        run_state.record_session(self.run_dir, self.runtime_record(), self.step, machine.as_dict())
 
     # ------------------------------------------------------------------ state
 
@@ -286,53 +251,30 @@ class Trainer:
         return torch.nn.parallel.DistributedDataParallel(model, device_ids=device_ids)
 
     def _restore(self, state: Dict[str, Any]) -> None:
-        if state.get("optimizer") is None:
-            raise MvfanError("this checkpoint holds a model only (best.pt); resume from checkpoints/last.pt")
-        if state.get("total_steps") != self.total_steps:
-            raise MvfanError(f"checkpoint planned {state.get('total_steps')} steps but this run plans {self.total_steps}: the training "
-                             "split or the schedule changed since it was written")
-        self.model.load_state_dict(state["model"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.scheduler.load_state_dict(state["scheduler"])
-        if self.scaler is not None and state.get("scaler"):
-            self.scaler.load_state_dict(state["scaler"])
-        self.step, self.epoch, self.step_in_epoch = int(state["step"]), int(state["epoch"]), int(state["step_in_epoch"])
-        self.nonfinite.total = int(state.get("skipped_steps", 0))
-        self.nonfinite.streak = int(state.get("nonfinite_streak", 0))
+        """Continue from last.pt's ``state`` (engine/run_state.py checks that it belongs to this run)."""
+        position = run_state.restore(state, self.model, self.optimizer, self.scheduler, self.scaler, self.nonfinite,
+                                     total_steps=self.total_steps, dropped_frames=self.dropped_frames)
+        self.step, self.epoch, self.step_in_epoch = position.step, position.epoch, position.step_in_epoch
         self.saved_step = self.step
-        if state.get("dropped_frames", {}).get("train", []) != self.dropped_frames["train"]:
-            raise MvfanError(f"the start-up check now leaves out training frames {self.dropped_frames['train'][:5]} but the "
-                             f"checkpoint's run left out {state.get('dropped_frames', {}).get('train', [])[:5]}: the training "
-                             "split's files changed since it was written, so the run cannot continue exactly")
-        self.best = state.get("best")
-        self.elapsed_before = float(state.get("elapsed_s", 0.0))
-        self.pending_validation = bool(state.get("pending_validation", False))
-        ckpt.restore_rng(state.get("rng"))
+        self.best, self.elapsed_before = position.best, position.elapsed_s
+        self.pending_validation = position.pending_validation
 
     def _state(self, full: bool, elapsed: float) -> Dict[str, Any]:
-        state: Dict[str, Any] = {
-            "config": config_to_dict(self.cfg), "model": ckpt.model_state(self.model), "step": self.step,
-            "epoch": self.epoch, "step_in_epoch": self.step_in_epoch, "total_steps": self.total_steps,
-            "best": self.best, "elapsed_s": elapsed, "validate": self.options.validate,
-            "pending_validation": self.pending_validation, "dropped_frames": self.dropped_frames,
-            "runtime": self.runtime_record(),
-        }
+        """The checkpoint state now: best.pt's, or (``full``) last.pt's with the optimizer, schedule and RNG."""
+        position = run_state.Position(self.step, self.epoch, self.step_in_epoch, self.best, elapsed, self.pending_validation)
+        state = run_state.checkpoint_state(self.cfg, self.model, position, total_steps=self.total_steps,
+                                           validate=self.options.validate, dropped_frames=self.dropped_frames,
+                                           runtime=self.runtime_record())
         if full:
-            state.update(optimizer=self.optimizer.state_dict(), scheduler=self.scheduler.state_dict(),
-                         scaler=None if self.scaler is None else self.scaler.state_dict(), rng=ckpt.capture_rng(),
-                         skipped_steps=self.nonfinite.total, nonfinite_streak=self.nonfinite.streak)
+            run_state.with_training_state(state, self.optimizer, self.scheduler, self.scaler, self.nonfinite)
         return state
 
     def save_last(self, elapsed: float) -> None:
-        """Write last.pt, unless the model holds non-finite values: then the previous last.pt (a good state) stays."""
+        """Write last.pt (rank 0), unless the model holds non-finite values: then the previous last.pt (a good state) stays."""
         if not self.ctx.is_main:
             return
-        if not all(bool(torch.isfinite(v).all()) for v in self.model.state_dict().values() if v.is_floating_point()):
-            tqdm.write(f"mvfan train: step {self.step}: the model holds non-finite values; checkpoints/last.pt is not "
-                       f"overwritten and keeps step {self.saved_step}", file=sys.stderr)
-            return
-        ckpt.save_checkpoint(self.run_dir / "checkpoints" / "last.pt", self._state(True, elapsed))
-        self.saved_step = self.step
+        if run_state.save_last(self.run_dir, self.model, lambda: self._state(True, elapsed), self.step, self.saved_step):
+            self.saved_step = self.step
 
     # ------------------------------------------------------------------ steps
 
@@ -469,9 +411,7 @@ class Trainer:
         improved = self.best is None or value > self.best["value"]
         if improved:
             self.best = {"metric": self.best_metric, "value": value, "step": self.step, "epoch": self.epoch}
-            state = self._state(False, elapsed())
-            state["metrics"] = result.metrics
-            ckpt.save_checkpoint(self.run_dir / "checkpoints" / "best.pt", state)
+            run_state.save_best(self.run_dir, self._state(False, elapsed()), result.metrics)
         self.logger.log({"kind": "val", "step": self.step, "epoch": self.epoch, "split": self.cfg.data.val_split,
                          "protocol": result.protocol, "headline": self.best_metric, "value": value, "metrics": result.metrics, "time_s": round(elapsed(), 3)})
         tqdm.write(f"mvfan train: step {self.step}: {self.cfg.data.val_split} {self.best_metric} = {value:.2f} "
@@ -638,17 +578,11 @@ def _train(cfg: Optional[Config], run_dir: Path, options: RunOptions, ctx: DistC
            overwrite: bool) -> TrainSummary:
     state = None
     if resume:
-        path = run_dir / "checkpoints" / "last.pt"
-        if not path.is_file():
-            raise MvfanError(f"--resume {run_dir}: no checkpoints/last.pt there (is it a run folder?)")
-        state = ckpt.load_checkpoint(path)
-        cfg = ckpt.checkpoint_config(state, path)
-        if ctx.is_main:  # a kill inside save_checkpoint leaves its temporary file
-            ckpt.remove_stale_temporaries(path.parent)
+        state, cfg = run_state.load_for_resume(run_dir, ctx.is_main)
         # A run started with --no-val stays without validation when resumed.
         options = dataclasses.replace(options, validate=options.validate and bool(state.get("validate", True)))
     elif ctx.is_main:
-        prepare_run_dir(run_dir, overwrite)
+        run_state.prepare_run_dir(run_dir, overwrite)
     if cfg is None or cfg.model is None:
         raise MvfanError("the config has no model section; use a model config such as vod_mvfan (`mvfan configs` lists them)")
     if options.data_root:

@@ -14,7 +14,8 @@ import torch
 
 from mvfan.config import load_config
 from mvfan.engine.distributed import barrier, setup, teardown
-from mvfan.engine.trainer import RunOptions, Trainer, prepare_run_dir
+from mvfan.engine.run_state import prepare_run_dir
+from mvfan.engine.trainer import RunOptions, Trainer
 
 from engine_helpers import TINY
 
