@@ -197,23 +197,23 @@ def test_demo_runs_end_to_end_at_a_small_size(tmp_path, capsys):
 
 
 def test_a_crash_during_validation_loses_no_training_and_resume_repeats_it(vod_sim, tmp_path, monkeypatch, capsys):
-    import mvfan.engine.trainer as trainer
+    import mvfan.engine.validation as validation
 
     common = ["--config", "vod_mvfan", "--data-root", str(vod_sim), *set_args(TINY + ["train.eval_every_epochs=1"]),
               "--epochs", "2", "--no-progress"]  # 4 steps an epoch; validations after steps 4 and 8
     reference, run = tmp_path / "reference", tmp_path / "crashed"
     assert main(["train", *common, "--out", str(reference)]) == 0
-    real = trainer.evaluate_detections
+    real = validation.evaluate_detections
 
     def crash(*args, **kwargs):
         raise RuntimeError("the disk caught fire")
 
-    monkeypatch.setattr(trainer, "evaluate_detections", crash)
+    monkeypatch.setattr(validation, "evaluate_detections", crash)
     with pytest.raises(RuntimeError, match="caught fire"):
         main(["train", *common, "--out", str(run)])
     state = load_checkpoint(run / "checkpoints" / "last.pt")
     assert state["step"] == 4 and state["pending_validation"]  # the epoch's training is saved
-    monkeypatch.setattr(trainer, "evaluate_detections", real)
+    monkeypatch.setattr(validation, "evaluate_detections", real)
     assert main(["train", "--resume", str(run), "--no-progress"]) == 0
     capsys.readouterr()
     vals = lambda r: [x["step"] for x in read_metrics(r / "metrics.jsonl") if x["kind"] == "val"]  # noqa: E731

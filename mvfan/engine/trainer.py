@@ -41,22 +41,20 @@ from mvfan.data.gt_sampling import GtSampling
 from mvfan.data.statistics import feature_statistics
 from mvfan.datasets import DATASETS
 from mvfan.datasets.build import build_checked_dataset, build_dataset
-from mvfan.datasets.evaluate import evaluate_detections
 from mvfan.engine import run_state
 from mvfan.engine.diagnostics import AttentionProbe, ParameterSnapshot, attention_modules, part_grad_norms
 from mvfan.engine.distributed import DistContext, all_gather_objects, mean_over_ranks, setup, teardown
-from mvfan.engine.inference import predict_dataset
 from mvfan.engine.kernels import KernelPlan, apply_plan, choose_plan
 from mvfan.engine.logging import MetricsLogger
 from mvfan.engine.machine import describe
 from mvfan.engine.precision import autocast, check_precision, make_grad_scaler, resolve_precision
 from mvfan.engine.runtime import NonFiniteSteps, StopFlag, deterministic_on_cpu, init_loader_worker, kill_point, snapshot_batchnorm
 from mvfan.engine.sampler import TrainBatchSampler, steps_per_epoch
+from mvfan.engine.validation import Validator, precise_bn
 from mvfan.errors import MvfanError
-from mvfan.eval.protocol import ProtocolResult, metric_at
+from mvfan.eval.protocol import ProtocolResult
 from mvfan.io import write_output
 from mvfan.model import build_model
-from mvfan.model.norm import recompute_batchnorm_stats
 from mvfan.reliability import Interrupted
 
 __all__ = ["NonFiniteStepsError", "RunOptions", "TrainSummary", "Trainer", "train"]
@@ -153,6 +151,10 @@ class Trainer:
         if resume_state is not None:
             self._restore(resume_state)
         self.ddp = self._wrap(model)
+        self.validator = None if self.val_ds is None else Validator(
+            self.val_ds, run_dir, ctx, metric=self.best_metric, protocol=cfg.train.eval_protocol or None, batch_size=self.micro,
+            num_workers=self.num_workers, precision=self.precision, kernels=self.kernel_plan,
+            progress=options.progress and ctx.is_main)
         self.logger = MetricsLogger(run_dir, enabled=ctx.is_main, resume_step=self.step if resume_state is not None else None,
                                     drop_val_at=self.step if self.pending_validation else None)
         self.probe = self._attention_probe(options.data_root or cfg.data.root) if ctx.is_main else None
@@ -380,43 +382,26 @@ class Trainer:
         Every rank uses the same micro-batches (those a single process would see), so the statistics
         agree across ranks and with a single-process run.
         """
-        n = self.cfg.train.precise_bn_batches
-        if n == 0:
-            return
-        loader = self._loader(self.epoch, 0, whole_batches=True)
-        batches = (b for i, b in zip(range(n), loader))
-        precision = self.precision
-
-        def forward(model, batch):
-            with autocast(precision, self.device):
-                return model(batch.points.to(self.device))
-
-        recompute_batchnorm_stats(self.model, batches, forward)
+        precise_bn(self.model, lambda: self._loader(self.epoch, 0, whole_batches=True), self.cfg.train.precise_bn_batches,
+                   self.precision, self.device)
 
     def validate(self, elapsed: Callable[[], float]) -> Optional[ProtocolResult]:
         """Recompute BN statistics, predict the val split (each rank its share), score it on rank 0; ``elapsed()`` is the run's time."""
-        if self.val_ds is None:
+        if self.validator is None:
             return None
         self.precise_bn()
-        dets = predict_dataset(self.model, self.val_ds, batch_size=self.micro, device=self.device,
-                               precision=self.precision, kernels=self.kernel_plan, ctx=self.ctx, num_workers=self.num_workers,
-                               # A bar nested in the training bar is only readable on a terminal.
-                               progress=self.options.progress and self.ctx.is_main and sys.stderr.isatty(), desc="validate")
-        kill_point("validation")
-        if not self.ctx.is_main:
+        done = self.validator(self.model, self.step, self.epoch, self.best)
+        if done is None:
             return None
-        result = evaluate_detections(self.val_ds, dets, protocol=self.cfg.train.eval_protocol or None)
-        value = metric_at(result.metrics, self.best_metric)
-        result.write_json(_eval_path(self.run_dir, self.step))
-        improved = self.best is None or value > self.best["value"]
-        if improved:
-            self.best = {"metric": self.best_metric, "value": value, "step": self.step, "epoch": self.epoch}
-            run_state.save_best(self.run_dir, self._state(False, elapsed()), result.metrics)
+        self.best = done.best
+        if done.improved:
+            run_state.save_best(self.run_dir, self._state(False, elapsed()), done.result.metrics)
         self.logger.log({"kind": "val", "step": self.step, "epoch": self.epoch, "split": self.cfg.data.val_split,
-                         "protocol": result.protocol, "headline": self.best_metric, "value": value, "metrics": result.metrics, "time_s": round(elapsed(), 3)})
-        tqdm.write(f"mvfan train: step {self.step}: {self.cfg.data.val_split} {self.best_metric} = {value:.2f} "
+                         "protocol": done.result.protocol, "headline": self.best_metric, "value": done.value,
+                         "metrics": done.result.metrics, "time_s": round(elapsed(), 3)})
+        tqdm.write(f"mvfan train: step {self.step}: {self.cfg.data.val_split} {self.best_metric} = {done.value:.2f} "
                    f"(best {self.best['value']:.2f} at step {self.best['step']})")
-        return result
+        return done.result
 
     def checkpointed_validation(self, elapsed: Callable[[], float]) -> Optional[ProtocolResult]:
         """Save, validate, save again: a crash or kill during validation loses no training, and
@@ -541,15 +526,6 @@ class Trainer:
             f"{self.saved_step} with finite parameters (the last update was at step {self.step - n}); `mvfan train --resume "
             f"{self.run_dir}` continues from it and goes on counting. Usual causes: a frame that breaks the model, too high "
             "a train.lr, fp16 overflow (train.precision=bf16 or fp32)")
-
-
-def _eval_path(run_dir: Path, step: int) -> Path:
-    path = run_dir / "eval" / f"step_{step:06d}.json"
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise MvfanError(f"cannot create {path.parent}: {err.strerror or err}") from None
-    return path
 
 
 def train(cfg: Optional[Config], run_dir: Path, options: RunOptions = RunOptions(), *, resume: bool = False,
