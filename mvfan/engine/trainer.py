@@ -18,6 +18,9 @@ Before training, every frame of both splits is read once (data/inspect.py ``chec
 that cannot be used stop the run with one summary, or are left out with ``train.skip_bad_frames``.
 A step whose loss or gradient is not finite changes nothing (no update, BatchNorm statistics put
 back) and is counted; ``train.max_nonfinite_steps`` of them in a row stop the run, saved.
+
+This module holds the loop and decides when to validate and save; validating is engine/validation.py,
+what the run folder and its checkpoints hold and resuming from them engine/run_state.py.
 """
 
 from __future__ import annotations
