@@ -235,13 +235,11 @@ class _Worker:
         with torch.no_grad():
             # The cost of NMS with many boxes: every anchor above a zero threshold, nms_pre_max a class.
             output, frame_ids = self.last
-            saved = dict(self.inner.decode_kwargs)
-            self.inner.decode_kwargs = {**saved, "score_threshold": 0.0}
+            every_anchor = dataclasses.replace(self.inner.decoding, score_threshold=0.0)
             t = time.perf_counter()
-            self.net.decode(output, frame_ids)
+            self.net.decode(output, frame_ids, every_anchor)
             self.sync()
             decode_full = (time.perf_counter() - t) * 1e3
-            self.inner.decode_kwargs = saved
         backend = self.net.describe() if self.exported else f"torch {torch.__version__} ({self.job['precision']})"
         return {"peak_mem_mb": _peak_memory_mb(self.device), "decode_full_ms": decode_full, "threads": torch.get_num_threads(),
                 "kernels": self.kernels, "machine": describe(self.device).as_dict(), "backend": backend}

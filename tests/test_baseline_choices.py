@@ -177,7 +177,7 @@ def _frame(out: HeadOutput, targets: AssignResult, i: int):
 def test_frame_normalisation_is_the_mean_of_the_frames_alone(yaw_in_loc):
     out, anchors, targets = _head_case()
     frame = anchor_head_loss(head_output=out, anchors=anchors, targets=targets,
-                             config=HeadLossConfig(normalize="frame", yaw_in_loc=yaw_in_loc))
+                             config=HeadLossConfig(loss_normalize="frame", yaw_in_loc=yaw_in_loc))
     batch = anchor_head_loss(head_output=out, anchors=anchors, targets=targets, config=HeadLossConfig(yaw_in_loc=yaw_in_loc))
     alone = [anchor_head_loss(head_output=o, anchors=anchors, targets=t, config=HeadLossConfig(yaw_in_loc=yaw_in_loc))
              for o, t in (_frame(out, targets, i) for i in range(3))]
@@ -205,7 +205,7 @@ def test_yaw_in_loc_moves_the_sine_term_with_the_loc_weight():
 
 def test_loss_config_checks_normalize():
     with pytest.raises(ValueError, match="normalize"):
-        HeadLossConfig(normalize="anchor")
+        HeadLossConfig(loss_normalize="anchor")
 
 
 def test_config_fields_reach_the_model():
@@ -214,7 +214,7 @@ def test_config_fields_reach_the_model():
     model = build_model(cfg)
     assert model.bev_view.pfn.norm == "slots" and model.bev_view.pfn_z_centre
     assert model.bev_view.pfn.in_channels == decorated_channels(len(cfg.data.point_features), "bev", z_centre=True)
-    assert model.head_loss.yaw_in_loc and model.head_loss.normalize == "frame"
+    assert model.head_loss.yaw_in_loc and model.head_loss.loss_normalize == "frame"
     with pytest.raises(ConfigError, match="pfn_norm"):
         load_config("astyx_pointpillars", overrides=["model.pfn_norm=padded"])
     with pytest.raises(ConfigError, match="loss_normalize"):

@@ -98,7 +98,7 @@ def _check_frame(model, exported: ExportedModel, points: PointBatch, frame_id: s
     if not boxes:
         return
     bound = max(agreement.bound.values())
-    threshold = float(model.decode_kwargs.get("score_threshold", 0.1))
+    threshold = model.decoding.score_threshold
     with torch.no_grad():
         assert_same_detections(model.decode(ref, [frame_id])[0], exported.decode(got, [frame_id])[0], bound, threshold)
 

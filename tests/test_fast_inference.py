@@ -8,6 +8,7 @@ mantissa) and decodes the same boxes from the same head output.
 from __future__ import annotations
 
 import copy
+import dataclasses
 
 import pytest
 import torch
@@ -102,11 +103,11 @@ def test_optimized_fp32_equals_reference(name, vod_root):
         # a flat score field, and a threshold inside it would make the box count a coin toss.
         top = torch.sigmoid(ref.head.cls_logits).amax(dim=-1).flatten().topk(81).values  # (81,)
         i = 20 + int(torch.argmax(top[20:80] - top[21:81]))
-        model.decode_kwargs["score_threshold"] = fast.model.decode_kwargs["score_threshold"] = float(top[i] + top[i + 1]) / 2
-        dets_ref, dets = model.decode(ref, batch.frame_ids), fast.decode(got, batch.frame_ids)
+        decoding = dataclasses.replace(model.decoding, score_threshold=float(top[i] + top[i + 1]) / 2)
+        dets_ref, dets = model.decode(ref, batch.frame_ids, decoding), fast.decode(got, batch.frame_ids, decoding)
         assert sum(len(d.scores) for d in dets_ref) > 0
         for d_ref, d in zip(dets_ref, dets):
-            assert len(d.scores) == len(d_ref.scores) < model.decode_kwargs["max_detections"]
+            assert len(d.scores) == len(d_ref.scores) < decoding.max_detections
             # The same boxes (to 5 cm: sizes decode through exp) and scores; equal scores may come
             # in another order.
             if len(d.scores):

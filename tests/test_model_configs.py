@@ -57,3 +57,53 @@ def test_model_section_errors_name_the_field():
         load_config("vod_mvfan", ["model.anchor_z_m=[0.1]"])
     with pytest.raises(ConfigError, match="model.knn_k"):
         load_config("vod_mvfan", ["model.knn_k=0"])
+
+
+def test_model_settings_keep_their_config_names():
+    """One vocabulary (issue 27): the parts the detector builds from ``ModelConfig`` take its fields
+    under the same names, so a setting is named once from the YAML to the module."""
+    import dataclasses
+    import inspect
+
+    from mvfan.config.schema import ModelConfig
+    from mvfan.model.bev_backbone import BevBackbone
+    from mvfan.model.losses import HeadLossConfig
+    from mvfan.model.postprocess import Decoding
+
+    config_fields = {f.name for f in dataclasses.fields(ModelConfig)}
+    assert {f.name for f in dataclasses.fields(Decoding)} <= config_fields
+    loss_fields = {f.name for f in dataclasses.fields(HeadLossConfig)}
+    assert {"weight_cls", "weight_loc", "weight_dir", "weight_dir_cls", "yaw_in_loc", "loss_normalize"} <= loss_fields & config_fields
+    backbone = set(inspect.signature(BevBackbone).parameters) - {"in_channels", "extra_channels"}
+    assert {"backbone_" + name for name in backbone} == {n for n in config_fields if n.startswith("backbone_")}
+
+
+def test_config_settings_reach_the_model_and_decoding_is_an_argument():
+    import dataclasses
+
+    import torch
+
+    from mvfan.model import build_model
+    from mvfan.model.postprocess import Decoding
+
+    cfg = load_config("astyx_pointpillars", overrides=["model.score_threshold=0.25", "model.max_detections=7",
+                                                       "model.weight_loc=3.0", "model.backbone_upsample_filters=[32,32,32]"])
+    model = build_model(cfg).eval()
+    assert model.decoding == Decoding(score_threshold=0.25, nms_iou_threshold=cfg.model.nms_iou_threshold,
+                                      nms_pre_max=cfg.model.nms_pre_max, max_detections=7)
+    assert model.head_loss.weight_loc == 3.0 and model.backbone.out_channels == 96
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        model.decoding.score_threshold = 0.5  # options are passed, not changed in place
+    # A frame of points near the sensor; the untrained head scores every anchor near its prior.
+    from mvfan.structures import PointBatch
+
+    g = torch.Generator().manual_seed(0)
+    pts = torch.cat([torch.rand(64, 3, generator=g) * torch.tensor([20.0, 10.0, 1.0]) + torch.tensor([5.0, -5.0, -1.0]),
+                     torch.rand(64, len(cfg.data.point_features) - 3, generator=g)], dim=1)
+    batch = PointBatch(pts, torch.tensor([0, 64]), tuple(cfg.data.point_features))
+    with torch.no_grad():
+        out = model(batch)
+        everything = model.decode(out, ["f"], dataclasses.replace(model.decoding, score_threshold=0.0, max_detections=500))
+        default = model.decode(out, ["f"])
+    assert len(default[0]) <= 7 < len(everything[0])
+    assert model.decoding.max_detections == 7  # the call's options did not stay on the model

@@ -307,7 +307,7 @@ def test_losses_under_bf16_autocast():
 
 
 def tiny_backbone(extra: int) -> BevBackbone:
-    return BevBackbone(in_channels=4, layer_nums=(1, 1, 1), num_filters=(8, 8, 8), num_upsample_filters=(4, 4, 4), extra_channels=extra)
+    return BevBackbone(in_channels=4, layer_nums=(1, 1, 1), filters=(8, 8, 8), upsample_filters=(4, 4, 4), extra_channels=extra)
 
 
 @pytest.mark.parametrize("hw, out_hw", [((320, 320), (160, 160)), ((624, 496), (312, 248)), ((101, 90), (51, 45))])

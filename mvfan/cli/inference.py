@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 from typing import Optional
@@ -115,10 +116,11 @@ def run_predict(args: argparse.Namespace) -> int:
     if not args.checkpoint:
         raise MvfanError("give --checkpoint CKPT")
     model, cfg, dataset, device, precision = _load(args)
+    decoding = None  # the config's
     if args.score_threshold is not None:
         if not 0.0 <= args.score_threshold <= 1.0:
             raise MvfanError(f"--score-threshold: must be in [0, 1], got {args.score_threshold}")
-        model.decode_kwargs["score_threshold"] = args.score_threshold
+        decoding = dataclasses.replace(model.decoding, score_threshold=args.score_threshold)
     out = Path(args.out)
     _clear_detection_folder(out, args.overwrite)
     counts = {"detections": 0, "empty": 0}
@@ -131,7 +133,7 @@ def run_predict(args: argparse.Namespace) -> int:
 
     # Each frame's file is written as soon as it is predicted: memory stays that of one batch.
     dets = iter_predictions(model, dataset, batch_size=args.batch_size, device=device, precision=precision,
-                            progress=not args.no_progress)
+                            progress=not args.no_progress, decoding=decoding)
     try:
         paths = write_detection_files(dataset, counted(dets), out)
     except Interrupted as err:

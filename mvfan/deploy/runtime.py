@@ -30,6 +30,7 @@ from mvfan.deploy.graph import OUTPUT_NAMES, input_names, plan_inputs
 from mvfan.errors import MvfanError, PathLike
 from mvfan.model.anchor_head import HeadOutput
 from mvfan.model.detector import MVFAN, ModelOutput
+from mvfan.model.postprocess import Decoding
 from mvfan.structures import Detections, PointBatch
 
 BACKENDS = ("onnxruntime", "openvino")
@@ -183,13 +184,9 @@ class ExportedModel:
         return self.planner.classes
 
     @property
-    def decode_kwargs(self) -> Dict[str, object]:
-        """The decoding options (score threshold, NMS), as on the model; change them in place."""
-        return self.planner.decode_kwargs
-
-    @decode_kwargs.setter
-    def decode_kwargs(self, value: Dict[str, object]) -> None:
-        self.planner.decode_kwargs = dict(value)
+    def decoding(self) -> Decoding:
+        """The decoding options (score threshold, NMS) of the model's config."""
+        return self.planner.decoding
 
     @property
     def point_features(self) -> Sequence[str]:
@@ -239,9 +236,10 @@ class ExportedModel:
 
     forward = __call__
 
-    def decode(self, output: ModelOutput, frame_ids: Sequence[str]) -> List[Detections]:
-        """Detections per frame from :meth:`__call__`'s output (the model's own decoding)."""
-        return self.planner.decode(output, frame_ids)
+    def decode(self, output: ModelOutput, frame_ids: Sequence[str], decoding: Optional[Decoding] = None) -> List[Detections]:
+        """Detections per frame from :meth:`__call__`'s output (the model's own decoding), with the
+        options ``decoding`` (default: the config's)."""
+        return self.planner.decode(output, frame_ids, decoding)
 
     def predict(self, points: Union[np.ndarray, Tensor], feature_names: Optional[Sequence[str]] = None,
                 frame_id: str = "frame") -> Detections:

@@ -38,6 +38,7 @@ from mvfan.engine.precision import autocast
 from mvfan.model.bev_backbone import BevBackbone
 from mvfan.model.detector import MVFAN, ModelOutput
 from mvfan.model.multiview import BasicBlock
+from mvfan.model.postprocess import Decoding
 from mvfan.structures import Detections, PointBatch
 
 __all__ = ["InferenceModel", "fold_batchnorm", "optimize_for_inference"]
@@ -124,8 +125,12 @@ class InferenceModel(nn.Module):
         with torch.no_grad(), autocast(self.precision, device):
             return self.model(points.to(device))
 
-    def decode(self, output: ModelOutput, frame_ids: Sequence[str]) -> List[Detections]:
-        return self.model.decode(output, frame_ids)
+    @property
+    def decoding(self) -> Decoding:
+        return self.model.decoding
+
+    def decode(self, output: ModelOutput, frame_ids: Sequence[str], decoding: Optional[Decoding] = None) -> List[Detections]:
+        return self.model.decode(output, frame_ids, decoding)
 
 
 def _log(line: str) -> None:

@@ -17,6 +17,7 @@ from mvfan.engine.kernels import KernelPlan
 from mvfan.engine.precision import autocast
 from mvfan.engine.runtime import init_loader_worker, kill_point
 from mvfan.errors import PathLike
+from mvfan.model.postprocess import Decoding
 from mvfan.structures import Batch, Detections
 
 __all__ = ["iter_predictions", "predict_batch", "predict_dataset", "write_detection_files"]
@@ -29,12 +30,14 @@ def _batches(dataset: RadarDataset, indices: Sequence[int], batch_size: int, num
 
 
 @torch.no_grad()
-def predict_batch(model: torch.nn.Module, batch: Batch, device: torch.device, precision: str) -> List[Detections]:
-    """Detections (on the CPU) of one batch; the model must be in eval mode."""
+def predict_batch(model: torch.nn.Module, batch: Batch, device: torch.device, precision: str,
+                  decoding: Optional[Decoding] = None) -> List[Detections]:
+    """Detections (on the CPU) of one batch; the model must be in eval mode. ``decoding``: the
+    decoding options (default: the model's config)."""
     points = batch.points.to(device)
     with autocast(precision, device):
         output = model(points)
-    detections = [d.to("cpu") for d in model.decode(output, batch.frame_ids)]
+    detections = [d.to("cpu") for d in model.decode(output, batch.frame_ids, decoding)]
     kill_point("batch")  # a test hook: a batch predicted, its detections not yet used
     return detections
 
@@ -43,7 +46,7 @@ def predict_batch(model: torch.nn.Module, batch: Batch, device: torch.device, pr
 def iter_predictions(model: torch.nn.Module, dataset: RadarDataset, *, batch_size: int = 8, device: torch.device,
                      precision: str = "fp32", indices: Optional[Sequence[int]] = None, num_workers: int = 0,
                      progress: bool = False, desc: str = "predict", optimize: bool = True,
-                     kernels: Union[str, KernelPlan] = "auto") -> Iterator[Detections]:
+                     kernels: Union[str, KernelPlan] = "auto", decoding: Optional[Decoding] = None) -> Iterator[Detections]:
     """The detections of the frames ``indices`` (default: all) of ``dataset``, one frame at a time, in order.
 
     Each batch is predicted when the previous one has been consumed and nothing is kept, so that a
@@ -63,7 +66,7 @@ def iter_predictions(model: torch.nn.Module, dataset: RadarDataset, *, batch_siz
             net = optimize_for_inference(inner, precision, device=device, kernels=kernels)
         loader = _batches(dataset, indices, batch_size, num_workers)
         for batch in tqdm(loader, desc=desc, unit="batch", disable=not progress, leave=False, dynamic_ncols=True):
-            yield from predict_batch(net, batch, device, precision)
+            yield from predict_batch(net, batch, device, precision, decoding)
     finally:
         inner.train(was_training)
 
@@ -72,7 +75,7 @@ def iter_predictions(model: torch.nn.Module, dataset: RadarDataset, *, batch_siz
 def predict_dataset(model: torch.nn.Module, dataset: RadarDataset, *, batch_size: int = 8, device: torch.device,
                     precision: str = "fp32", ctx: Optional[DistContext] = None, num_workers: int = 0,
                     progress: bool = False, desc: str = "predict", optimize: bool = True,
-                    kernels: Union[str, KernelPlan] = "auto") -> List[Detections]:
+                    kernels: Union[str, KernelPlan] = "auto", decoding: Optional[Decoding] = None) -> List[Detections]:
     """Detections of every frame of ``dataset``, in its order (empty frames give empty Detections).
 
     With ``optimize`` (the default) an inference copy of the model runs
@@ -85,7 +88,7 @@ def predict_dataset(model: torch.nn.Module, dataset: RadarDataset, *, batch_size
     rank, world = (ctx.rank, ctx.world_size) if ctx is not None else (0, 1)
     mine = list(iter_predictions(model, dataset, batch_size=batch_size, device=device, precision=precision,
                                  indices=range(rank, len(dataset), world), num_workers=num_workers, progress=progress,
-                                 desc=desc, optimize=optimize, kernels=kernels))
+                                 desc=desc, optimize=optimize, kernels=kernels, decoding=decoding))
     if world == 1:
         return mine
     gathered = all_gather_objects(mine, ctx)

@@ -3,7 +3,7 @@
 Stage i downsamples its input by ``layer_strides[i]`` with a 3x3 conv, then applies
 ``layer_nums[i]`` 3x3 convs (each conv: BatchNorm eps 1e-3, momentum 0.01, ReLU). Every
 stage's output is upsampled by a transposed conv of stride ``upsample_strides[i]`` to
-``num_upsample_filters[i]`` channels at one common resolution and the maps are concatenated
+``upsample_filters[i]`` channels at one common resolution and the maps are concatenated
 (384 channels at stride 2 by default; 160 x 160 on VoD's 320 x 320 canvas).
 
 Radar maps (DESIGN.md sec. 4): with ``extra_channels = R > 0`` the forward pass takes a BEV
@@ -53,10 +53,10 @@ class BevBackbone(nn.Module):
         in_channels: channels C of the input canvas.
         layer_nums: number of extra 3x3 convs after the strided conv of each stage.
         layer_strides: stride of each stage's first conv.
-        num_filters: output channels of each stage.
+        filters: output channels of each stage.
         upsample_strides: integer stride (>= 1) of each stage's transposed conv; the products
             ``prod(layer_strides[:i+1]) / upsample_strides[i]`` must be equal (the output stride).
-        num_upsample_filters: channels of each upsampled map; they are concatenated.
+        upsample_filters: channels of each upsampled map; they are concatenated.
         extra_channels: R, channels of the optional radar map concatenated to every stage input.
     """
 
@@ -66,19 +66,19 @@ class BevBackbone(nn.Module):
         in_channels: int,
         layer_nums: Sequence[int] = (3, 5, 5),
         layer_strides: Sequence[int] = (2, 2, 2),
-        num_filters: Sequence[int] = (64, 128, 256),
+        filters: Sequence[int] = (64, 128, 256),
         upsample_strides: Sequence[int] = (1, 2, 4),
-        num_upsample_filters: Sequence[int] = (128, 128, 128),
+        upsample_filters: Sequence[int] = (128, 128, 128),
         extra_channels: int = 0,
     ) -> None:
         super().__init__()
         n = len(layer_nums)
-        lengths = {len(layer_strides), len(num_filters), len(upsample_strides), len(num_upsample_filters)}
+        lengths = {len(layer_strides), len(filters), len(upsample_strides), len(upsample_filters)}
         if n == 0 or lengths != {n}:
             raise ValueError(
-                "BevBackbone: layer_nums, layer_strides, num_filters, upsample_strides and num_upsample_filters "
-                f"must have the same non-zero length, got {list(layer_nums)}, {list(layer_strides)}, {list(num_filters)}, "
-                f"{list(upsample_strides)}, {list(num_upsample_filters)}"
+                "BevBackbone: layer_nums, layer_strides, filters, upsample_strides and upsample_filters "
+                f"must have the same non-zero length, got {list(layer_nums)}, {list(layer_strides)}, {list(filters)}, "
+                f"{list(upsample_strides)}, {list(upsample_filters)}"
             )
         if in_channels <= 0 or extra_channels < 0:
             raise ValueError(f"BevBackbone: in_channels must be > 0 and extra_channels >= 0, got {in_channels}, {extra_channels}")
@@ -96,7 +96,7 @@ class BevBackbone(nn.Module):
         self.in_channels = int(in_channels)
         self.extra_channels = int(extra_channels)
         self._out_stride = int(out_strides[0])
-        self._out_channels = int(sum(num_upsample_filters))
+        self._out_channels = int(sum(upsample_filters))
         # Run the convolutions in the channels_last layout (set by optimize_for_inference, which
         # also stores the weights that way; faster with oneDNN and cuDNN).
         self.channels_last = False
@@ -104,7 +104,7 @@ class BevBackbone(nn.Module):
         self.blocks = nn.ModuleList()
         self.deblocks = nn.ModuleList()
         stage_in = self.in_channels
-        for num_layers, stride, width, up, up_width in zip(layer_nums, layer_strides, num_filters, upsample_strides, num_upsample_filters):
+        for num_layers, stride, width, up, up_width in zip(layer_nums, layer_strides, filters, upsample_strides, upsample_filters):
             layers = _conv_bn_relu(stage_in + self.extra_channels, width, int(stride))
             for _ in range(int(num_layers)):
                 layers += _conv_bn_relu(width, width, 1)
@@ -120,7 +120,7 @@ class BevBackbone(nn.Module):
 
     @property
     def out_channels(self) -> int:
-        """Channels of the output map (the sum of ``num_upsample_filters``)."""
+        """Channels of the output map (the sum of ``upsample_filters``)."""
         return self._out_channels
 
     @property
@@ -157,7 +157,7 @@ class BevBackbone(nn.Module):
         Returns:
             (B, out_channels, ceil(H / out_stride), ceil(W / out_stride)) feature map in the input's
             dtype (e.g. (B, 384, 160, 160) for a 320 x 320 canvas), or with ``concat=False`` the
-            stages' (B, num_upsample_filters[i], ...) maps.
+            stages' (B, upsample_filters[i], ...) maps.
         """
         self._check_inputs(canvas, radar_map)
         dense_radar = radar_map

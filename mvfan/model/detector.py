@@ -17,11 +17,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 import contextlib
+import dataclasses
 from typing import Dict, List, Mapping, Optional, Sequence, Tuple
 
 import torch
 from torch import Tensor, nn
 
+from mvfan.config.schema import DataConfig, ModelConfig
 from mvfan.model.anchor_head import AnchorHead, HeadOutput
 from mvfan.model.anchors import AnchorGenerator
 from mvfan.model.assigner import assign_batch
@@ -29,7 +31,7 @@ from mvfan.model.bev_backbone import BevBackbone
 from mvfan.model.losses import HeadLossConfig, anchor_head_loss, sigmoid_focal_loss
 from mvfan.model.multiview import ViewEncoder
 from mvfan.model.positional_map import PositionalMap
-from mvfan.model.postprocess import decode_detections
+from mvfan.model.postprocess import Decoding, decode_detections
 from mvfan.model.radar_backbone import RadarFeatureBackbone, RadarLevels
 from mvfan.ops.common import autocast_dtype
 from mvfan.ops.pillar_conv import PillarCanvas
@@ -104,72 +106,64 @@ class LossOutput:
 
 
 class MVFAN(nn.Module):
-    """The detector. Build it with :func:`mvfan.model.build_model` from a config.
+    """The detector, from the typed sections of a config (:func:`mvfan.model.build_model` passes them).
+
+    Every setting of the network keeps the name of its ``ModelConfig`` field (mvfan/config/schema.py
+    documents them): the loss weights become :class:`HeadLossConfig`, the decoding options
+    :class:`Decoding` and the 2D backbone's ``backbone_*`` fields the keywords of :class:`BevBackbone`,
+    each under the same name (less the ``backbone_`` prefix).
 
     Args:
-        point_features: names of the point columns the model reads (first three x, y, z).
-        radar_features: the radar-assisted features R, a subset of ``point_features``.
-        classes: detection classes (head outputs in this order).
-        bev_grid, cylinder_grid: the two pillar grids; points outside the BEV grid are dropped.
-        feature_norm: column -> (mean, std) normalisation applied to the point features.
-        multi_view, positional_map, radar_assisted: the ablation switches.
-        anchor_sizes, anchor_z, anchor_rotations, matched_iou, unmatched_iou: per class.
-        head_loss: loss weights of the anchor head; ``weight_ax`` weighs L_ax.
-        decode: keyword arguments of :func:`mvfan.model.postprocess.decode_detections`.
-        attention_logits: ``"dot"`` or ``"cosine"``, the logits of every attention map (mvfan.model.attention).
-        pm_residual: the Positional Map's output ``F + gamma * (w @ F)`` instead of ``w @ F``.
-        The remaining arguments are the widths and depths of ModelConfig (mvfan/config/schema.py).
+        model: the ``model`` section: the ablation switches, widths, anchors, losses, decoding.
+        data: the ``data`` section: the point columns the model reads (x, y, z first), the radar-assisted
+            features, the detection classes and the feature normalisation.
+        bev_grid, cylinder_grid: the two pillar grids (``Config.bev_grid``, ``Config.cylinder_grid``);
+            points outside the BEV grid are dropped.
     """
 
-    def __init__(
-        self, *, point_features: Sequence[str], radar_features: Sequence[str], classes: Sequence[str],
-        bev_grid: GridSpec, cylinder_grid: GridSpec, feature_norm: Mapping[str, Tuple[float, float]],
-        multi_view: bool, positional_map: bool, radar_assisted: bool,
-        anchor_sizes: Sequence[Sequence[float]], anchor_z: Sequence[float], anchor_rotations: Sequence[float],
-        matched_iou: Sequence[float], unmatched_iou: Sequence[float],
-        max_points_per_pillar: int = 10, pfn_channels: int = 64, view_channels: int = 64,
-        pfn_norm: str = "points", pfn_z_centre: bool = False,
-        view_strides: Sequence[int] = (1, 2, 4), knn_k: int = 16, pm_channels: int = 64, fa_blocks: int = 3,
-        fa_sample_ratio: float = 0.5, backbone: Optional[dict] = None, head_loss: HeadLossConfig = HeadLossConfig(),
-        weight_ax: float = 1.0, decode: Optional[dict] = None, attention_logits: str = "dot", pm_residual: bool = False,
-    ) -> None:
+    def __init__(self, model: ModelConfig, data: DataConfig, *, bev_grid: GridSpec, cylinder_grid: GridSpec) -> None:
         super().__init__()
-        if positional_map and not multi_view:
+        m = model
+        if m.positional_map and not m.multi_view:
             raise ValueError("positional_map needs multi_view")
-        self.point_features = tuple(point_features)
-        self.classes = tuple(classes)
+        self.point_features = tuple(data.point_features)
+        self.classes = tuple(data.classes)
         self.bev_grid, self.cylinder_grid = bev_grid, cylinder_grid
-        self.multi_view, self.positional_map, self.radar_assisted = multi_view, positional_map, radar_assisted
-        self.radar_columns = [self.point_features.index(n) for n in radar_features]
+        self.multi_view, self.positional_map, self.radar_assisted = m.multi_view, m.positional_map, m.radar_assisted
+        self.radar_columns = [self.point_features.index(n) for n in data.radar_features]
+        feature_norm = dict(data.feature_norm)
         mean = [feature_norm.get(n, (0.0, 1.0))[0] for n in self.point_features]
         std = [feature_norm.get(n, (0.0, 1.0))[1] for n in self.point_features]
         self.register_buffer("feature_mean", torch.tensor(mean), persistent=False)
         self.register_buffer("feature_std", torch.tensor(std), persistent=False)
         c = len(self.point_features)
-        view = dict(pfn_channels=pfn_channels, resnet_strides=tuple(view_strides),
-                    resnet_channels=(view_channels,) * len(view_strides), max_points_per_pillar=max_points_per_pillar,
-                    pfn_norm=pfn_norm, pfn_z_centre=pfn_z_centre)
-        self.bev_view = ViewEncoder(bev_grid, "bev", c, out_channels=view_channels if multi_view else pfn_channels,
-                                    use_resnet=multi_view, **view)
-        self.cyl_view = ViewEncoder(cylinder_grid, "cylinder", c, out_channels=view_channels, **view) if multi_view else None
-        d0 = 2 * view_channels if multi_view else pfn_channels
-        self.pos_map = (PositionalMap(feature_channels=d0, d=pm_channels, k=knn_k, logits=attention_logits, residual=pm_residual)
-                        if positional_map else None)
+        view = dict(pfn_channels=m.pfn_channels, resnet_strides=tuple(m.view_strides),
+                    resnet_channels=(m.view_channels,) * len(m.view_strides), max_points_per_pillar=m.max_points_per_pillar,
+                    pfn_norm=m.pfn_norm, pfn_z_centre=m.pfn_z_centre)
+        self.bev_view = ViewEncoder(bev_grid, "bev", c, out_channels=m.view_channels if m.multi_view else m.pfn_channels,
+                                    use_resnet=m.multi_view, **view)
+        self.cyl_view = ViewEncoder(cylinder_grid, "cylinder", c, out_channels=m.view_channels, **view) if m.multi_view else None
+        d0 = 2 * m.view_channels if m.multi_view else m.pfn_channels
+        self.pos_map = (PositionalMap(feature_channels=d0, d=m.pm_channels, k=m.knn_k, logits=m.attention_logits,
+                                      residual=m.pm_residual)
+                        if m.positional_map else None)
         self.radar_backbone = (
-            RadarFeatureBackbone(d0, len(self.radar_columns), num_blocks=fa_blocks, k=knn_k, sample_ratio=fa_sample_ratio,
-                                 logits=attention_logits)
-            if radar_assisted else None
+            RadarFeatureBackbone(d0, len(self.radar_columns), num_blocks=m.fa_blocks, k=m.knn_k, sample_ratio=m.fa_sample_ratio,
+                                 logits=m.attention_logits)
+            if m.radar_assisted else None
         )
-        canvas_channels = d0 if (multi_view or radar_assisted) else pfn_channels
-        self.backbone = BevBackbone(in_channels=canvas_channels, extra_channels=len(self.radar_columns) if radar_assisted else 0,
-                                    **(backbone or {}))
-        self.anchor_generator = AnchorGenerator(grid=bev_grid, feature_stride=self.backbone.out_stride, sizes=anchor_sizes,
-                                                z_centres=anchor_z, rotations=tuple(anchor_rotations))
+        canvas_channels = d0 if (m.multi_view or m.radar_assisted) else m.pfn_channels
+        self.backbone = BevBackbone(in_channels=canvas_channels, extra_channels=len(self.radar_columns) if m.radar_assisted else 0,
+                                    **_fields_of(m, ("layer_nums", "layer_strides", "filters", "upsample_strides", "upsample_filters"),
+                                                 prefix="backbone_"))
+        self.anchor_generator = AnchorGenerator(grid=bev_grid, feature_stride=self.backbone.out_stride, sizes=m.anchor_sizes_m,
+                                                z_centres=m.anchor_z_m, rotations=tuple(m.anchor_rotations))
         self.head = AnchorHead(in_channels=self.backbone.out_channels, num_classes=len(self.classes),
                                num_anchors_per_location=self.anchor_generator.num_anchors_per_location)
-        self.matched_iou, self.unmatched_iou = tuple(matched_iou), tuple(unmatched_iou)
-        self.head_loss, self.weight_ax = head_loss, weight_ax
-        self.decode_kwargs = dict(decode or {})
+        self.matched_iou, self.unmatched_iou = tuple(m.matched_iou), tuple(m.unmatched_iou)
+        self.head_loss = HeadLossConfig(**_fields_of(m, _CONFIG_LOSS_FIELDS))
+        self.weight_ax = m.weight_ax
+        self.decoding = Decoding(**_fields_of(m, [f.name for f in dataclasses.fields(Decoding)]))
         # Run the Positional Map and the radar backbone in fp32 under autocast (set by
         # optimize_for_inference; training keeps autocast everywhere).
         self.fp32_point_ops = False
@@ -313,9 +307,22 @@ class MVFAN(nn.Module):
         return sigmoid_focal_loss(logits, onehot).sum(dim=1).mean()
 
     @torch.no_grad()
-    def decode(self, output: ModelOutput, frame_ids: Sequence[str]) -> List[Detections]:
-        """Detections per frame (radar frame) from a forward's output."""
-        return decode_detections(output.head, output.anchors, frame_ids, self.classes, **self.decode_kwargs)
+    def decode(self, output: ModelOutput, frame_ids: Sequence[str], decoding: Optional[Decoding] = None) -> List[Detections]:
+        """Detections per frame (radar frame) from a forward's output, with the options ``decoding``
+        (default: the config's, :attr:`decoding`)."""
+        d = self.decoding if decoding is None else decoding
+        return decode_detections(output.head, output.anchors, frame_ids, self.classes, score_threshold=d.score_threshold,
+                                 nms_iou_threshold=d.nms_iou_threshold, max_detections=d.max_detections,
+                                 nms_pre_max=d.nms_pre_max)
+
+
+# The loss fields of ModelConfig that HeadLossConfig takes under the same names (weight_ax is the detector's).
+_CONFIG_LOSS_FIELDS = ("weight_cls", "weight_loc", "weight_dir", "weight_dir_cls", "yaw_in_loc", "loss_normalize")
+
+
+def _fields_of(section: object, names: Sequence[str], prefix: str = "") -> Dict[str, object]:
+    """``{name: section.<prefix + name>}``: a config section's fields as a part's keywords of the same names."""
+    return {name: getattr(section, prefix + name) for name in names}
 
 
 def foreground_mask(xyz: Tensor, offsets: Tensor, batch: Batch) -> Tensor:

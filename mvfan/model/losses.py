@@ -20,7 +20,7 @@ Two choices of the config (``model.yaw_in_loc``, ``model.loss_normalize``; docs/
 * ``yaw_in_loc``: the sine term is the 7th residual of ``loc`` (weight 2, as in SECOND and OpenPCDet)
   instead of a separate term weighted 0.2 (the paper's Eq. loss_total read literally). ``dir`` is
   still reported, but not added to ``total`` a second time.
-* ``normalize``: ``"batch"`` divides every term by the positive anchors of the whole batch, so a
+* ``loss_normalize``: ``"batch"`` divides every term by the positive anchors of the whole batch, so a
   frame with no objects does not weigh its background as much as a frame full of cars;
   ``"frame"`` divides each frame's terms by that frame's positives and averages the frames (OpenPCDet).
 
@@ -44,22 +44,27 @@ from mvfan.model.box_coder import DIR_OFFSET, ResidualCoder, direction_target
 
 @dataclass(frozen=True)
 class HeadLossConfig:
-    """Weights and hyper-parameters of :func:`anchor_head_loss`."""
+    """Weights and hyper-parameters of :func:`anchor_head_loss`.
 
-    cls_weight: float = 1.0
-    loc_weight: float = 2.0
-    dir_weight: float = 0.2
-    dir_cls_weight: float = 0.2
+    The fields that a config sets carry the names of their ``ModelConfig`` fields (mvfan/config/schema.py),
+    where they are documented: ``weight_cls``, ``weight_loc``, ``weight_dir``, ``weight_dir_cls``,
+    ``yaw_in_loc``, ``loss_normalize``. The others are the anchor head's fixed choices.
+    """
+
+    weight_cls: float = 1.0
+    weight_loc: float = 2.0
+    weight_dir: float = 0.2
+    weight_dir_cls: float = 0.2
+    yaw_in_loc: bool = False
+    loss_normalize: str = "batch"
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
     smooth_l1_beta: float = 1.0 / 9.0
     dir_offset: float = DIR_OFFSET
-    yaw_in_loc: bool = False
-    normalize: str = "batch"
 
     def __post_init__(self) -> None:
-        if self.normalize not in ("batch", "frame"):
-            raise ValueError(f"normalize must be 'batch' or 'frame', got {self.normalize!r}")
+        if self.loss_normalize not in ("batch", "frame"):
+            raise ValueError(f"loss_normalize must be 'batch' or 'frame', got {self.loss_normalize!r}")
 
 
 @dataclass(frozen=True)
@@ -135,7 +140,7 @@ def _losses(head_output: HeadOutput, anchors: Tensor, targets: AssignResult, box
         )
     cls_target = targets.cls_target.to(cls_logits.device)  # (B, A)
     positive = cls_target > 0  # (B, A)
-    if config.normalize == "frame":  # each frame by its positives, then the mean over frames
+    if config.loss_normalize == "frame":  # each frame by its positives, then the mean over frames
         frame_weight = 1.0 / (positive.sum(1).clamp(min=1).float() * b)  # (B,)
         weight_pos = frame_weight.unsqueeze(1).expand(b, a)[positive]  # (P,)
 
@@ -169,12 +174,12 @@ def _losses(head_output: HeadOutput, anchors: Tensor, targets: AssignResult, box
 
     if config.yaw_in_loc:  # the sine residual is L_loc's 7th term
         loc_loss = loc_loss + dir_loss
-        total = config.cls_weight * cls_loss + config.loc_weight * loc_loss + config.dir_cls_weight * dir_cls_loss
+        total = config.weight_cls * cls_loss + config.weight_loc * loc_loss + config.weight_dir_cls * dir_cls_loss
     else:
         total = (
-            config.cls_weight * cls_loss
-            + config.loc_weight * loc_loss
-            + config.dir_weight * dir_loss
-            + config.dir_cls_weight * dir_cls_loss
+            config.weight_cls * cls_loss
+            + config.weight_loc * loc_loss
+            + config.weight_dir * dir_loss
+            + config.weight_dir_cls * dir_cls_loss
         )
     return HeadLosses(total=total, cls=cls_loss, loc=loc_loss, dir=dir_loss, dir_cls=dir_cls_loss)

@@ -16,6 +16,7 @@ Per frame, as OpenPCDet's single-head multi-class anchor head:
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import List, Sequence
 
 import torch
@@ -27,6 +28,35 @@ from mvfan.ops.nms import rotated_nms
 from mvfan.structures import Boxes3D, Detections, wrap_angle
 
 BEV_COLUMNS = [0, 1, 3, 4, 6]  # (x, y, l, w, yaw) of a (x, y, z, l, w, h, yaw) box
+
+
+@dataclass(frozen=True)
+class Decoding:
+    """The decoding options of :func:`decode_detections`, named as their ``ModelConfig`` fields.
+
+    A model holds the options of its config (``MVFAN.decoding``); a caller that wants others passes
+    its own to ``decode``, e.g. ``dataclasses.replace(model.decoding, score_threshold=0.3)``.
+
+    Attributes:
+        score_threshold: minimum sigmoid score kept.
+        nms_iou_threshold: BEV IoU above which a lower-scoring box of the same class is suppressed.
+        nms_pre_max: most boxes a class takes into NMS (the top scores).
+        max_detections: most boxes a frame.
+    """
+
+    score_threshold: float = 0.1
+    nms_iou_threshold: float = 0.01
+    nms_pre_max: int = 1000
+    max_detections: int = 500
+
+    def __post_init__(self) -> None:
+        if (self.score_threshold < 0 or not 0 <= self.nms_iou_threshold <= 1 or self.max_detections < 1
+                or self.nms_pre_max < 1):
+            raise ValueError(
+                f"decode_detections: need score_threshold >= 0, 0 <= nms_iou_threshold <= 1, max_detections >= 1, "
+                f"nms_pre_max >= 1; got {self.score_threshold}, {self.nms_iou_threshold}, {self.max_detections}, "
+                f"{self.nms_pre_max}"
+            )
 
 
 def _empty(frame_id: str, classes: Sequence[str], device: torch.device) -> Detections:
@@ -119,11 +149,7 @@ def decode_detections(
         B :class:`Detections` (radar frame, float32 boxes, yaw in (-pi, pi], scores in [0, 1],
         sorted by descending score); a frame without detections gets an empty one.
     """
-    if score_threshold < 0 or not 0 <= nms_iou_threshold <= 1 or max_detections < 1 or nms_pre_max < 1:
-        raise ValueError(
-            f"decode_detections: need score_threshold >= 0, 0 <= nms_iou_threshold <= 1, max_detections >= 1, "
-            f"nms_pre_max >= 1; got {score_threshold}, {nms_iou_threshold}, {max_detections}, {nms_pre_max}"
-        )
+    Decoding(score_threshold, nms_iou_threshold, nms_pre_max, max_detections)  # checks the options
     cls_logits = head_output.cls_logits.detach().float()  # (B, A, C)
     deltas = head_output.box_deltas.detach().float()  # (B, A, 7)
     dir_logits = head_output.dir_logits.detach().float()  # (B, A, D)
