@@ -105,11 +105,11 @@ def run_stream(checkpoint: Path, out: Path, batch_size: int, score_threshold: fl
     kept: List[Any] = []
     first: Dict[str, float] = {}
 
-    def measured(model, batch, device, precision):
+    def measured(model, batch, device, precision, decoding=None):
         if not first:
             first.update(rss=_rss_mb(), fds=_fds(), threads=_status("Threads"), t=time.perf_counter())
         t0 = time.perf_counter()
-        detections = real(model, batch, device, precision)
+        detections = real(model, batch, device, precision, decoding)
         t1 = time.perf_counter()
         if keep:
             kept.extend(detections)
