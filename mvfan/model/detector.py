@@ -18,7 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 import contextlib
 import dataclasses
-from typing import Dict, List, Mapping, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import torch
 from torch import Tensor, nn
